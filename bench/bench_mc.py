@@ -4,7 +4,8 @@
 
 For each square image size it prints the median wall time (ms) of :func:`mc_predict` (the
 deterministic prefix once, the T stochastic remainders stacked along the batch, channels_last
-where it pays) and of :func:`mc_predict_plain` (T full forward passes), and their ratio. The two
+where it pays, batch norm folded into the convs) and of :func:`mc_predict_plain` (T full
+forward passes of the model as trained), and their ratio. The two
 are timed alternately so that machine load affects both alike.
 """
 

@@ -26,6 +26,7 @@ the prefix (see :mod:`perception.mc`).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -39,6 +40,7 @@ __all__ = [
     "MCDropout2d",
     "PrefixState",
     "cascade_loss",
+    "fold_batchnorm",
     "mc_dropout",
 ]
 
@@ -46,7 +48,16 @@ PSP_BINS: tuple[int, ...] = (6, 3, 2, 1)
 
 
 def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
-    """Bilinear resize (align_corners=True, like Caffe's Interp layer) to ``size``."""
+    """Bilinear resize (align_corners=True, like Caffe's Interp layer) to ``size``.
+
+    Two exact shortcuts for speed on CPU: a 1x1 map is broadcast (every output pixel equals
+    the single input value), and maps of few channels are resized in the contiguous layout,
+    where the kernel is several times faster than in channels_last.
+    """
+    if x.shape[-2:] == (1, 1):
+        return x.expand(*x.shape[:2], *size)
+    if x.shape[1] <= 4 and not x.is_contiguous():
+        x = x.contiguous()
     return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
 
 
@@ -165,12 +176,18 @@ class PrefixState:
     size: tuple[int, int]
 
     def repeat(self, times: int) -> PrefixState:
-        """Stack ``times`` copies along the batch dimension (sample-major: copy t is rows t*N..)."""
-        return PrefixState(
-            stem=self.stem.repeat(times, 1, 1, 1),
-            high=self.high.repeat(times, 1, 1, 1),
-            size=self.size,
-        )
+        """Stack ``times`` copies along the batch dimension (sample-major: copy t is rows t*N..).
+
+        The memory format (contiguous or channels_last) of each tensor is kept.
+        """
+
+        def rep(t: Tensor) -> Tensor:
+            out = t.repeat(times, 1, 1, 1)  # repeat() always returns a contiguous tensor
+            if t.is_contiguous(memory_format=torch.channels_last) and not t.is_contiguous():
+                out = out.contiguous(memory_format=torch.channels_last)
+            return out
+
+        return PrefixState(stem=rep(self.stem), high=rep(self.high), size=self.size)
 
     def to(self, *, memory_format: torch.memory_format) -> PrefixState:
         """Return the state with both tensors in ``memory_format``."""
@@ -310,6 +327,39 @@ class BICNet(nn.Module):
     def forward(self, x: Tensor) -> Tensor | tuple[Tensor, Tensor, Tensor]:
         """``remainder(prefix(x))``: cascade logits in training mode, full-res logits otherwise."""
         return self.remainder(self.prefix(x))
+
+
+def fold_batchnorm(model: BICNet) -> BICNet:
+    """An inference copy of ``model`` with every batch norm folded into the conv before it.
+
+    Each ConvBN ``bn(conv(x))`` becomes one conv with weight ``w * g / sqrt(var + eps)`` and
+    bias ``b - mean * g / sqrt(var + eps)``: the same function in eval mode (to float rounding),
+    one pass over memory fewer per layer. The copy is for inference only (eval or MC mode);
+    ``model`` is left untouched.
+    """
+    folded = copy.deepcopy(model)
+    for mod in folded.modules():
+        if not isinstance(mod, ConvBN):
+            continue
+        conv, bn = mod[0], mod[1]
+        assert isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)
+        with torch.no_grad():
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            fused = nn.Conv2d(
+                conv.in_channels,
+                conv.out_channels,
+                conv.kernel_size,  # type: ignore[arg-type]
+                stride=conv.stride,  # type: ignore[arg-type]
+                padding=conv.padding,  # type: ignore[arg-type]
+                dilation=conv.dilation,  # type: ignore[arg-type]
+                bias=True,
+            ).to(conv.weight.device)
+            fused.weight.copy_(conv.weight * scale[:, None, None, None])
+            fused.bias.copy_(bn.bias - bn.running_mean * scale)
+        mod[0] = fused
+        mod[1] = nn.Identity()
+    folded.eval()
+    return folded
 
 
 @contextmanager

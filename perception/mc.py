@@ -11,6 +11,7 @@ with the same masks. Both return an :class:`MCResult` with the mean probability 
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from perception.bicnet import BICNet, mc_dropout
+from perception.bicnet import BICNet, fold_batchnorm, mc_dropout
 
 __all__ = ["MCResult", "mc_predict", "mc_predict_plain", "screen"]
 
@@ -149,6 +150,26 @@ def _summarise(logits: Tensor, samples: int, n: int, single: bool) -> MCResult:
     return MCResult(prob_safe=out[0], entropy=out[1], mutual_info=out[2], samples=samples)
 
 
+# model -> (weights signature, batch-norm-folded copy); refreshed when any weight changes.
+_FOLDED: weakref.WeakKeyDictionary[BICNet, tuple[tuple, BICNet]] = weakref.WeakKeyDictionary()
+
+
+def _signature(model: BICNet) -> tuple:
+    tensors = [*model.parameters(), *model.buffers()]
+    return tuple((t.device, t.data_ptr(), t._version) for t in tensors)
+
+
+def _folded(model: BICNet) -> BICNet:
+    """The cached :func:`fold_batchnorm` copy of ``model`` (rebuilt after weight updates)."""
+    sig = _signature(model)
+    hit = _FOLDED.get(model)
+    if hit is not None and hit[0] == sig:
+        return hit[1]
+    folded = fold_batchnorm(model)
+    _FOLDED[model] = (sig, folded)
+    return folded
+
+
 def _check_samples(samples: int) -> None:
     if int(samples) != samples or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples}")
@@ -184,6 +205,7 @@ def mc_predict(
     batch_samples: bool | int = True,
     device: str | torch.device | None = None,
     channels_last: bool | None = None,
+    fold_bn: bool = True,
 ) -> MCResult:
     """MC-dropout prediction with the deterministic prefix computed once.
 
@@ -194,7 +216,9 @@ def mc_predict(
     as many as fit ``STACK_PIXEL_BUDGET`` input pixels, an int: that many, ``False``: one at a
     time), with masks from a generator seeded by ``seed`` (``None``: fresh entropy). ``device``
     defaults to the model's; ``channels_last`` defaults to on for images of 128x128 and up.
-    The model's train/eval modes are restored afterwards.
+    ``fold_bn`` runs a cached copy with batch norm folded into the convs
+    (:func:`perception.bicnet.fold_batchnorm`; rebuilt when the weights change). The model's
+    train/eval modes are restored afterwards.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device
@@ -204,6 +228,8 @@ def mc_predict(
     cl = _use_channels_last(dev, x.shape[-2:]) if channels_last is None else channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
     model.to(dev)
+    if fold_bn:
+        model = _folded(model)
     with mc_dropout(model), torch.inference_mode():
         state = model.prefix(x.to(dev).contiguous(memory_format=fmt)).to(memory_format=fmt)
         chunk = _chunk_size(batch_samples, samples, n * x.shape[-2] * x.shape[-1])
@@ -228,8 +254,8 @@ def mc_predict_plain(
 ) -> MCResult:
     """Reference MC dropout: ``samples`` full forward passes, masks as in :func:`mc_predict`.
 
-    Same arguments as :func:`mc_predict`; no prefix reuse, batching or channels_last, so for the
-    same ``seed`` the two agree to float rounding.
+    Same arguments as :func:`mc_predict`; no prefix reuse, batching, channels_last or batch-norm
+    folding, so for the same ``seed`` the two agree to float rounding.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device

@@ -205,3 +205,46 @@ def test_overfit_one_image() -> None:
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0], losses
+
+
+def _random_bn(seed: int = 0) -> BICNet:
+    torch.manual_seed(seed)
+    net = BICNet().eval()
+    with torch.no_grad():
+        for mod in net.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.uniform_(-0.2, 0.2)
+                mod.running_var.uniform_(0.5, 2.0)
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.uniform_(-0.1, 0.1)
+    return net
+
+
+def test_folded_batchnorm_is_the_same_function() -> None:
+    from perception import fold_batchnorm
+
+    net = _random_bn()
+    folded = fold_batchnorm(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # untouched
+    x = torch.rand(2, 1, 64, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), net(x), atol=1e-4, rtol=1e-4)
+    img = _image(64, 96)
+    fast = mc_predict(net, img, samples=3, seed=1)
+    unfolded = mc_predict(net, img, samples=3, seed=1, fold_bn=False)
+    plain = mc_predict_plain(net, img, samples=3, seed=1)
+    np.testing.assert_allclose(fast.prob_safe, plain.prob_safe, atol=1e-5)
+    np.testing.assert_allclose(unfolded.prob_safe, plain.prob_safe, atol=1e-5)
+
+
+def test_folded_copy_follows_weight_updates() -> None:
+    net = _random_bn(1)
+    img = _image(64, 64)
+    before = mc_predict(net, img, samples=2, seed=0).prob_safe
+    with torch.no_grad():
+        net.classifier.bias.add_(torch.tensor([-3.0, 3.0]))  # strongly favour "safe"
+    after = mc_predict(net, img, samples=2, seed=0).prob_safe
+    plain = mc_predict_plain(net, img, samples=2, seed=0).prob_safe
+    np.testing.assert_allclose(after, plain, atol=1e-5)
+    assert after.mean() > before.mean() + 0.1

@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-all demo lint bench clean
+.PHONY: test test-all demo experiments lint bench clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -18,6 +18,10 @@ test-all: $(STAMP)
 ## demo: the main job on the built-in defaults
 demo: $(STAMP)
 	$(VENV)/bin/bennu-hd demo --out demo_out
+
+## experiments: render, train and evaluate the paper's experiments 1 and 2 (docs/results)
+experiments: $(STAMP)
+	BIN=$(VENV)/bin/bennu-hd bash scripts/experiments.sh
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -593,13 +593,16 @@ class Dataset:
                     raise
                 warnings.warn(f"skipping frame {k}: {exc}", RuntimeWarning, stacklevel=2)
 
-    def as_torch(self, transform: Callable | None = None) -> Any:
+    def as_torch(self, transform: Callable | None = None, mode: str | None = None) -> Any:
         """A ``torch.utils.data.Dataset`` of (image float 1xHxW in [0, 1], label int64 HxW).
 
-        Labels keep 255 (ignore). ``transform(image, label)`` -> (image, label), if given,
-        is applied to the tensors.
+        Labels keep 255 (ignore); ``mode`` picks the hazard mode's label (default: the
+        dataset's). ``transform(image, label)`` -> (image, label), if given, is applied to the
+        tensors.
         """
-        return _torch_frames_class()(self.root, transform)
+        if mode is not None and mode not in MODES:
+            raise ValueError(f"unknown hazard mode {mode!r}; choose one of {', '.join(MODES)}")
+        return _torch_frames_class()(self.root, transform, mode)
 
 
 def _torch_frames_class() -> type:
@@ -613,10 +616,13 @@ def _torch_frames_class() -> type:
     class TorchFrames(TorchDataset):
         """Frames of a bennu-hd dataset as tensors (picklable for DataLoader workers)."""
 
-        def __init__(self, root: str | os.PathLike[str], transform: Callable | None) -> None:
+        def __init__(
+            self, root: str | os.PathLike[str], transform: Callable | None, mode: str | None
+        ) -> None:
             self.root = Path(root)
             self.transform = transform
             self._ds = Dataset(root)
+            self.mode = mode or self._ds.mode
 
         def __len__(self) -> int:
             return len(self._ds)
@@ -624,7 +630,7 @@ def _torch_frames_class() -> type:
         def __getitem__(self, index: int) -> tuple[Any, Any]:
             f = self._ds[index]
             image = torch.from_numpy(f.image.astype(np.float32) / 255.0)[None]
-            label = torch.from_numpy(f.label.astype(np.int64))
+            label = torch.from_numpy(f.labels[self.mode].astype(np.int64))
             if self.transform is not None:
                 image, label = self.transform(image, label)
             return image, label

@@ -190,3 +190,46 @@ def histogram_panel(series: dict[str, np.ndarray], *, title: str, unit: str,
     cv2.putText(img, "fraction", (2, top - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
                 (220, 220, 220), 1, cv2.LINE_AA)  # fmt: skip
     return titled(img, title)
+
+
+def scatter_panel(series: dict[str, tuple[np.ndarray, np.ndarray]], *, title: str, xlabel: str,
+                  ylim: tuple[float, float] = (0.0, 1.0),
+                  size: tuple[int, int] = (420, 260)) -> np.ndarray:  # fmt: skip
+    """Scatter of ``(x, y)`` series (colours as :func:`histogram_panel`) with ticks and a legend.
+
+    Non-finite points are left out; ``ylim`` fixes the y range (metrics: 0..1).
+    """
+    w, h = size
+    img = np.zeros((h, w, 3), np.uint8)
+    left, right, top, bottom = 44, 10, 26, 34
+    pw, ph = w - left - right, h - top - bottom
+    xs = [np.asarray(x, float) for x, _ in series.values()]
+    allx = np.concatenate([x[np.isfinite(x)] for x in xs] or [np.zeros(1)])
+    lo, hi = (float(allx.min()), float(allx.max())) if allx.size else (0.0, 1.0)
+    if hi <= lo:
+        lo, hi = lo - 0.5, hi + 0.5
+    y0, y1 = ylim
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (90, 90, 90), 1)
+    for frac in (0.25, 0.5, 0.75):
+        y = top + int(round(ph * (1 - frac)))
+        cv2.line(img, (left, y), (left + pw, y), (45, 45, 45), 1)
+    for k, (name, (x, y)) in enumerate(series.items()):
+        colour = SERIES_RGB[k % len(SERIES_RGB)]
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        px = left + np.round(pw * (x[ok] - lo) / (hi - lo)).astype(int)
+        py = top + np.round(ph * (1 - np.clip((y[ok] - y0) / (y1 - y0), 0, 1))).astype(int)
+        for u, v in zip(px.tolist(), py.tolist(), strict=True):
+            cv2.circle(img, (u, v), 2, colour, -1, cv2.LINE_AA)
+        cv2.putText(img, f"{name} (n={int(ok.sum())})", (left + 6, top + 14 + 14 * k),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, colour, 1, cv2.LINE_AA)  # fmt: skip
+    for frac in (0.0, 0.5, 1.0):
+        x = left + int(round(pw * frac))
+        cv2.putText(img, f"{lo + frac * (hi - lo):.3g}", (max(x - 14, 0), h - 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (220, 220, 220), 1, cv2.LINE_AA)  # fmt: skip
+        y = top + int(round(ph * (1 - frac)))
+        cv2.putText(img, f"{y0 + frac * (y1 - y0):.2g}", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.38, (220, 220, 220), 1, cv2.LINE_AA)  # fmt: skip
+    cv2.putText(img, xlabel, (left + pw // 2 - 4 * len(xlabel), h - 4), cv2.FONT_HERSHEY_SIMPLEX,
+                0.4, (220, 220, 220), 1, cv2.LINE_AA)  # fmt: skip
+    return titled(img, title)

@@ -37,6 +37,7 @@ from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader
 from tqdm import tqdm
 
+from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import BICNet, cascade_loss
@@ -48,6 +49,7 @@ __all__ = [
     "TrainConfig",
     "augment_batch",
     "load_checkpoint",
+    "manifest_sha256",
     "train",
 ]
 
@@ -87,6 +89,8 @@ class TrainConfig:
     the training datasets). ``brightness`` is the half-width of the multiplicative brightness
     jitter and ``gamma`` of the log-gamma jitter (image only). ``device="auto"`` uses CUDA when
     available. ``mc_samples``/``threshold_images`` set the MC-dropout entropy threshold.
+    ``label_mode`` trains on another hazard mode's labels than the datasets' own (every
+    dataset stores the labels of both modes); ``None`` keeps the datasets' mode.
     """
 
     train_dirs: tuple[str, ...]
@@ -108,6 +112,7 @@ class TrainConfig:
     num_workers: int = 0
     mc_samples: int = 8
     threshold_images: int = 64
+    label_mode: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_dirs", _paths(self.train_dirs))
@@ -127,6 +132,10 @@ class TrainConfig:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
+            )
+        if self.label_mode is not None and self.label_mode not in HAZARD_MODES:
+            raise ValueError(
+                f"unknown label_mode {self.label_mode!r}; choose one of {', '.join(HAZARD_MODES)}"
             )
         if self.device not in DEVICES:
             raise ValueError(f"unknown device {self.device!r}; choose one of {', '.join(DEVICES)}")
@@ -262,7 +271,7 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
     val_ds = [_open_dataset(d) for d in cfg.val_dirs]
     ref = train_ds[0]
     for ds in [*train_ds[1:], *val_ds]:
-        if ds.mode != ref.mode:
+        if cfg.label_mode is None and ds.mode != ref.mode:
             raise ValueError(
                 f"dataset {ds.root} has hazard mode {ds.mode!r} but {ref.root} has "
                 f"{ref.mode!r}: train and validate on datasets of one mode"
@@ -282,8 +291,13 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
     return train_ds, val_ds
 
 
+def manifest_sha256(dataset_dir: str | os.PathLike[str]) -> str:
+    """The sha256 of a dataset's ``manifest.json``, as recorded in checkpoints."""
+    return _sha256(Path(dataset_dir) / "manifest.json")
+
+
 def _manifest_hashes(datasets: Sequence[Dataset]) -> dict[str, str]:
-    return {str(d.root): _sha256(d.root / "manifest.json") for d in datasets}
+    return {str(d.root): manifest_sha256(d.root) for d in datasets}
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -371,7 +385,8 @@ def load_checkpoint(
     except TypeError as exc:
         raise ValueError(f"{p}: bad architecture arguments {arch!r} ({exc})") from exc
     _check_state(model, ckpt["model"], p)
-    model.load_state_dict(ckpt["model"])
+    state = {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    model.load_state_dict(state)
     model.to(device).eval()
     meta = {k: v for k, v in ckpt.items() if k not in ("model", "optimizer", "scheduler")}
     return model, meta
@@ -414,13 +429,18 @@ def _batches(
 
 @torch.no_grad()
 def _validate(
-    model: BICNet, val_ds: Sequence[Dataset], batch: int, dev: torch.device, workers: int
+    model: BICNet,
+    val_ds: Sequence[Dataset],
+    batch: int,
+    dev: torch.device,
+    workers: int,
+    mode: str | None = None,
 ) -> dict[str, float]:
     model.eval()
     counts = SafetyCounts()
     loss_sum, n_pix = 0.0, 0
     for ds in val_ds:
-        loader = DataLoader(ds.as_torch(), batch_size=batch, num_workers=workers)
+        loader = DataLoader(ds.as_torch(mode=mode), batch_size=batch, num_workers=workers)
         for img, lab in loader:
             img, lab = img.to(dev), lab.to(dev)
             logits = model(img)
@@ -565,7 +585,7 @@ def _train(
     stop_after: int | None,
 ) -> Path:
     last_path, best_path = out / "last.pt", out / "best.pt"
-    data = ConcatDataset([d.as_torch() for d in train_ds])
+    data = ConcatDataset([d.as_torch(mode=cfg.label_mode) for d in train_ds])
     n_train = len(data)
     batch = min(cfg.batch_size, n_train)
     steps = n_train // batch
@@ -642,7 +662,7 @@ def _train(
             bar.close()
             train_time = time.perf_counter() - t0
             row: dict[str, float] = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen, 1)}
-            row.update(_validate(model, val_ds, batch, dev, cfg.num_workers))
+            row.update(_validate(model, val_ds, batch, dev, cfg.num_workers, cfg.label_mode))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0
             row["images_per_s"] = seen / train_time if train_time > 0 else math.nan

@@ -1,0 +1,158 @@
+"""``bennu-hd`` subcommands of the perception stage: evaluate, experiments, real-images, ship.
+
+bennu-hd evaluate --checkpoint PATH|default --data DIR [--mode M] --out DIR [--name N]
+bennu-hd experiments --data-root runs/data --runs runs --out docs/results [--epochs N]
+bennu-hd real-images --out docs/real_images.png [--checkpoint PATH|default]
+bennu-hd ship-checkpoint RUN/last.pt --provenance "COMMAND"   writes the packaged default
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_parsers", "real_image_panels"]
+
+
+def _load(checkpoint: str) -> tuple[Any, dict[str, Any]]:
+    from perception.default import load_default
+    from perception.train import load_checkpoint
+
+    return load_default() if checkpoint == "default" else load_checkpoint(checkpoint)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a checkpoint on one labelled dataset; JSON/Markdown/plots into --out."""
+    from perception.evaluate import evaluate, write_report
+
+    model, meta = _load(args.checkpoint)
+    threshold = args.threshold if args.threshold is not None else meta.get("entropy_threshold")
+    if threshold is None:
+        raise ValueError(
+            f"{args.checkpoint} has no entropy threshold (unfinished training run): pass "
+            "--threshold or finish the run"
+        )
+    ev = evaluate(model, args.data, threshold=float(threshold), mode=args.mode,
+                  samples=args.samples, seed=args.seed)  # fmt: skip
+    name = args.name or Path(args.data).name
+    paths = write_report({f"{name}/{ev.mode}": ev}, args.out, name=name)
+    for unc in ("without", "with"):
+        m = ev.pooled[unc]
+        print(f"{unc:>7} uncertainty: precision {100 * m['precision']:.2f}  sensitivity "
+              f"{100 * m['sensitivity']:.2f}  accuracy {100 * m['accuracy']:.2f}  mIoU "
+              f"{100 * m['miou']:.2f}")  # fmt: skip
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def cmd_experiments(args: argparse.Namespace) -> int:
+    """Train what is missing and write both experiments' reports."""
+    from perception.experiments import run_experiments
+
+    which = tuple(int(w) for w in args.which.split(","))
+    written = run_experiments(args.data_root, args.runs, args.out, epochs=args.epochs,
+                              samples=args.samples, seed=args.seed, which=which)  # fmt: skip
+    for name, paths in written.items():
+        print(f"{name}: {paths['md']}")
+    return 0
+
+
+def real_image_panels(model: Any, threshold: float, images: dict[str, np.ndarray], *,
+                      size: int = 512, samples: int = 8, seed: int = 0) -> np.ndarray:  # fmt: skip
+    """Per real image: image, P(safe), entropy and the screened safety map (green/red)."""
+    import cv2
+
+    from hd_gym import viz
+    from perception.mc import LN2, mc_predict, screen
+
+    rows = []
+    for name, img in images.items():
+        small = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+        res = mc_predict(model, small, samples=samples, seed=seed)
+        pred, screened = screen(res.prob_safe, res.entropy, threshold)
+        cells = [
+            viz.titled(viz.to_rgb(small), f"{name} (real OCAMS, {img.shape[1]} px -> {size})"),
+            viz.titled(viz.colorize(res.prob_safe, 0.0, 1.0), "P(safe)"),
+            viz.titled(viz.colorize(res.entropy, 0.0, LN2), f"entropy (threshold {threshold:.3f})"),
+            viz.titled(
+                viz.blend(viz.to_rgb(small), viz.safety_rgb(pred), 0.5),
+                f"safe with uncertainty ({100 * pred.mean():.0f} %; screened "
+                f"{100 * screened.mean():.0f} %)",
+            ),
+        ]
+        rows.append(viz.grid(cells, 4))
+    return viz.grid(rows, 1)
+
+
+def cmd_real_images(args: argparse.Namespace) -> int:
+    """Run the model on the real Bennu images in ../shared/data/astrovision."""
+    from hd_gym import viz
+    from hd_gym.reference import real_images
+
+    images = real_images()
+    if not images:
+        raise ValueError("no real images found (expected ../shared/data/astrovision/*.png)")
+    model, meta = _load(args.checkpoint)
+    fig = real_image_panels(model, float(meta["entropy_threshold"]), images, size=args.size,
+                            samples=args.samples, seed=args.seed)  # fmt: skip
+    print(f"wrote {viz.save_png(args.out, fig)}")
+    return 0
+
+
+def cmd_ship(args: argparse.Namespace) -> int:
+    """Slim a finished training checkpoint into the packaged default."""
+    from perception.default import DEFAULT_CHECKPOINT, export_checkpoint
+
+    out = export_checkpoint(args.checkpoint, args.out or DEFAULT_CHECKPOINT,
+                            provenance=args.provenance)  # fmt: skip
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def add_parsers(sub: Any) -> None:
+    """Add the perception subcommands to the ``bennu-hd`` subparsers ``sub``."""
+    from hd_gym.hazard import MODES
+
+    p = sub.add_parser("evaluate", help="the paper's metrics of a checkpoint on a dataset")
+    p.add_argument("--checkpoint", default="default", help="a .pt file, or 'default'")
+    p.add_argument("--data", required=True, help="a labelled dataset (bennu-hd generate)")
+    p.add_argument("--mode", choices=MODES, default=None, help="label mode (default: dataset's)")
+    p.add_argument("--out", required=True, help="report directory")
+    p.add_argument("--name", default=None, help="report name (default: the dataset's name)")
+    p.add_argument("--samples", type=int, default=8, help="MC-dropout passes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threshold", type=float, default=None,
+                   help="entropy threshold (default: the checkpoint's)")  # fmt: skip
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("experiments", help="the paper's experiments 1 and 2 (trains if needed)")
+    p.add_argument("--data-root", required=True, help="datasets: <site>/ and tag/")
+    p.add_argument("--runs", required=True, help="training runs directory")
+    p.add_argument("--out", required=True, help="report directory, e.g. docs/results")
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="epochs of every run (default: NKO 15, KOS and NKO-roughness 8)",
+    )
+    p.add_argument("--samples", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--which", default="1,2", help="experiments to run: 1, 2 or 1,2")
+    p.set_defaults(func=cmd_experiments)
+
+    p = sub.add_parser("real-images", help="BICNet on the real OSIRIS-REx images")
+    p.add_argument("--out", required=True, help="PNG path")
+    p.add_argument("--checkpoint", default="default")
+    p.add_argument("--size", type=int, default=512, help="resize the 1024 px images to this")
+    p.add_argument("--samples", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_real_images)
+
+    p = sub.add_parser("ship-checkpoint", help="write a finished run as the packaged default")
+    p.add_argument("checkpoint", help="RUN/last.pt of a finished training run")
+    p.add_argument("--provenance", required=True, help="the command that trained it")
+    p.add_argument("--out", default=None, help="default: perception/weights/bicnet_default.pt")
+    p.set_defaults(func=cmd_ship)

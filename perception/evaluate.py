@@ -1,0 +1,384 @@
+"""The paper's evaluation of a BICNet checkpoint on a labelled dataset.
+
+:func:`evaluate` runs MC dropout over every frame of a dataset and scores the predictions with
+the paper's metrics (Section "Metric Definitions"), each in four variants:
+
+* ``without``: predicted safe where the MC mean P(safe) > 0.5;
+* ``with``: the same, with pixels whose predictive entropy exceeds the checkpoint's threshold
+  screened (predicted unsafe, left out of accuracy and mIoU);
+* ``without_noshadow`` / ``with_noshadow``: the same with shadowed pixels ignored (the values
+  in parentheses in the paper's tables).
+
+Beyond the paper it reports expected calibration error, the AUROC of entropy as a detector of
+errors and PAvPU, and per-image metrics with each frame's GSD, viewing angle and visibility
+ratio. :func:`write_report` writes JSON, Markdown, per-image plots and qualitative panels
+(image, without uncertainty, with uncertainty, entropy) in the paper's colours.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hd_gym import viz
+from hd_gym.dataset import MODES, Dataset
+from hd_gym.files import write_atomic
+from perception.bicnet import BICNet
+from perception.mc import LN2, mc_predict, screen
+from perception.metrics import (
+    IGNORE_LABEL,
+    SafetyCounts,
+    error_detection_auroc,
+    expected_calibration_error,
+    pavpu,
+)
+
+__all__ = [
+    "PAPER",
+    "VARIANTS",
+    "Evaluation",
+    "evaluate",
+    "markdown_table",
+    "write_report",
+]
+
+VARIANTS = ("without", "with", "without_noshadow", "with_noshadow")
+METRICS = ("precision", "sensitivity", "accuracy", "miou")
+PER_IMAGE_AXES = (
+    ("gsd_m", "GSD (m/px)"),
+    ("viewing_angle_deg", "viewing angle (deg)"),
+    ("visibility_ratio", "visibility ratio"),
+)
+
+# The paper's tables (percent): (without, with) uncertainty, shadowed pixels kept.
+PAPER: dict[str, dict[str, dict[str, float]]] = {
+    "sandpiper/slope_roughness": {
+        "without": {"precision": 60.66, "sensitivity": 67.21, "accuracy": 69.53, "miou": 52.05},
+        "with": {"precision": 76.98, "sensitivity": 20.09, "accuracy": 82.29, "miou": 65.76},
+        "without_noshadow": {
+            "precision": 62.91, "sensitivity": 70.05, "accuracy": 69.41, "miou": 52.27
+        },
+        "with_noshadow": {
+            "precision": 77.67, "sensitivity": 21.86, "accuracy": 82.01, "miou": 65.93
+        },
+    },
+    "sandpiper/roughness_only": {
+        "without": {"precision": 77.24, "sensitivity": 61.61, "accuracy": 63.53, "miou": 44.87},
+        "with": {"precision": 85.71, "sensitivity": 28.78, "accuracy": 73.77, "miou": 55.11},
+        "without_noshadow": {
+            "precision": 78.92, "sensitivity": 63.66, "accuracy": 64.41, "miou": 45.31
+        },
+        "with_noshadow": {
+            "precision": 86.32, "sensitivity": 31.63, "accuracy": 73.93, "miou": 54.98
+        },
+    },
+    "tag/nko": {
+        "without": {"precision": 49.02, "sensitivity": 61.16, "accuracy": 67.44, "miou": 48.65},
+        "with": {"precision": 61.38, "sensitivity": 26.60, "accuracy": 78.62, "miou": 60.04},
+        "without_noshadow": {
+            "precision": 50.21, "sensitivity": 66.53, "accuracy": 67.09, "miou": 48.66
+        },
+        "with_noshadow": {
+            "precision": 61.66, "sensitivity": 30.80, "accuracy": 77.09, "miou": 59.23
+        },
+    },
+    "tag/kos": {
+        "without": {"precision": 50.08, "sensitivity": 42.18, "accuracy": 67.24, "miou": 45.48},
+        "with": {"precision": 65.05, "sensitivity": 2.87, "accuracy": 83.11, "miou": 52.58},
+        "without_noshadow": {
+            "precision": 50.42, "sensitivity": 50.37, "accuracy": 65.32, "miou": 45.11
+        },
+        "with_noshadow": {
+            "precision": 64.89, "sensitivity": 4.05, "accuracy": 82.65, "miou": 55.87
+        },
+    },
+}  # fmt: skip
+
+
+@dataclass
+class Evaluation:
+    """Everything :func:`evaluate` measured on one dataset.
+
+    ``pooled[variant]`` holds the paper's metrics over all pixels of all frames (fractions);
+    ``per_image`` one row per frame (metadata plus ``<variant>/<metric>``); ``extra`` the
+    beyond-the-paper scores; ``examples`` the maps of a few frames for qualitative panels.
+    """
+
+    dataset: str
+    mode: str
+    samples: int
+    threshold: float
+    pooled: dict[str, dict[str, float]]
+    per_image: list[dict[str, Any]]
+    extra: dict[str, float]
+    examples: list[dict[str, Any]] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (without the example maps)."""
+        return {
+            "dataset": self.dataset,
+            "mode": self.mode,
+            "samples": self.samples,
+            "entropy_threshold": self.threshold,
+            "frames": len(self.per_image),
+            "pooled": self.pooled,
+            "extra": self.extra,
+            "per_image": self.per_image,
+        }
+
+
+def _open(dataset: str | os.PathLike[str], mode: str | None) -> tuple[Dataset, str]:
+    path = Path(dataset)
+    if not path.is_dir():
+        raise ValueError(f"dataset directory {path} does not exist")
+    ds = Dataset(path)
+    if len(ds) == 0:
+        raise ValueError(f"dataset {path} has no frames")
+    mode = ds.mode if mode is None else mode
+    if mode not in MODES:
+        raise ValueError(f"unknown hazard mode {mode!r}; choose one of {', '.join(MODES)}")
+    name = "_label.png" if mode == ds.mode else f"_label_{mode}.png"
+    missing = ds.path(0, name)
+    if not missing.is_file():
+        raise ValueError(
+            f"dataset {path} has no labels of mode {mode!r} ({missing} is missing): evaluation "
+            "needs a labelled dataset made by bennu-hd generate"
+        )
+    return ds, mode
+
+
+def _row_metrics(counts: dict[str, SafetyCounts]) -> dict[str, float]:
+    row: dict[str, float] = {}
+    for v, c in counts.items():
+        m = c.metrics()
+        for k in (*METRICS, "screening_rate"):
+            row[f"{v}/{k}"] = float(m[k])
+    return row
+
+
+def evaluate(
+    model: BICNet,
+    dataset: str | os.PathLike[str],
+    *,
+    threshold: float,
+    mode: str | None = None,
+    samples: int = 8,
+    seed: int = 0,
+    examples: int = 4,
+    progress: bool = True,
+    max_pixels_extra: int = 4_000_000,
+) -> Evaluation:
+    """Score ``model`` (MC dropout, ``samples`` passes) on every frame of ``dataset``.
+
+    ``threshold`` is the entropy threshold (nats) for screening, normally the checkpoint's
+    ``entropy_threshold``; ``mode`` the hazard mode of the labels (default the dataset's). The
+    MC masks of frame ``k`` are seeded with ``seed + k``, so results are reproducible.
+    ``examples`` frames, evenly spaced, keep their maps for qualitative panels. The extra scores
+    use a seeded subsample of at most ``max_pixels_extra`` labelled pixels.
+    """
+    if not math.isfinite(threshold) or not 0.0 <= threshold <= LN2 + 1e-6:
+        raise ValueError(f"threshold must be an entropy in [0, ln 2] nats, got {threshold}")
+    ds, mode = _open(dataset, mode)
+    n = len(ds)
+    keep = set(np.linspace(0, n - 1, examples).round().astype(int).tolist()) if examples else set()
+    totals = {v: SafetyCounts() for v in VARIANTS}
+    rows: list[dict[str, Any]] = []
+    picks: list[dict[str, Any]] = []
+    rng = np.random.default_rng(seed)
+    per_frame_budget = max(1, max_pixels_extra // n)
+    samp_p, samp_e, samp_l = [], [], []
+    for k in tqdm(range(n), desc=f"evaluate {ds.root.name}", unit="frame", disable=not progress):
+        f = ds[k]
+        label = f.labels[mode]
+        res = mc_predict(model, f.image, samples=samples, seed=seed + k)
+        pred, screened = screen(res.prob_safe, res.entropy, threshold)
+        plain = res.prob_safe > 0.5
+        no_shadow = np.where(f.shadow, np.uint8(IGNORE_LABEL), label)
+        counts = {
+            "without": SafetyCounts.from_arrays(plain, label),
+            "with": SafetyCounts.from_arrays(pred, label, screened),
+            "without_noshadow": SafetyCounts.from_arrays(plain, no_shadow),
+            "with_noshadow": SafetyCounts.from_arrays(pred, no_shadow, screened),
+        }
+        for v in VARIANTS:
+            totals[v] = totals[v] + counts[v]
+        meta = f.metadata
+        row: dict[str, Any] = {
+            "index": k,
+            "gsd_m": float(meta.get("gsd_m", math.nan)),
+            "viewing_angle_deg": float(meta.get("viewing_angle_deg", math.nan)),
+            "visibility_ratio": float(meta.get("visibility_ratio", math.nan)),
+            "sun_incidence_deg": float(meta.get("sun", {}).get("incidence_deg", math.nan))
+            if isinstance(meta.get("sun"), dict)
+            else math.nan,
+        }
+        row.update(_row_metrics(counts))
+        rows.append(row)
+        lab_idx = np.flatnonzero(label.ravel() != IGNORE_LABEL)
+        if lab_idx.size:
+            take = rng.choice(lab_idx, size=min(per_frame_budget, lab_idx.size), replace=False)
+            samp_p.append(res.prob_safe.ravel()[take])
+            samp_e.append(res.entropy.ravel()[take])
+            samp_l.append(label.ravel()[take])
+        if k in keep:
+            picks.append(
+                {
+                    "index": k,
+                    "image": f.image,
+                    "label": label,
+                    "prob_safe": res.prob_safe,
+                    "entropy": res.entropy,
+                    "pred_without": plain,
+                    "pred_with": pred,
+                    "screened": screened,
+                    "gsd_m": row["gsd_m"],
+                }
+            )
+    pooled = {v: {k: float(x) for k, x in totals[v].metrics().items()} for v in VARIANTS}
+    extra: dict[str, float] = {}
+    if samp_p:
+        p, e, lab = (np.concatenate(a) for a in (samp_p, samp_e, samp_l))
+        extra = {
+            "ece": expected_calibration_error(p, lab),
+            "auroc_entropy_error": error_detection_auroc(e, p > 0.5, lab),
+            "pavpu": pavpu(p > 0.5, e, lab, threshold),
+            "pixels": int(p.size),
+        }
+    return Evaluation(
+        dataset=str(ds.root),
+        mode=mode,
+        samples=samples,
+        threshold=float(threshold),
+        pooled=pooled,
+        per_image=rows,
+        extra=extra,
+        examples=picks,
+    )
+
+
+# --------------------------------------------------------------------------- reports
+
+
+def _pct(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{100 * x:.2f}"
+
+
+def markdown_table(
+    results: dict[str, Evaluation], paper: dict[str, dict[str, dict[str, float]]] | None = None
+) -> str:
+    """A Markdown table like the paper's: without / with uncertainty, (shadows ignored).
+
+    ``results`` maps a row-group name (e.g. ``"sandpiper/slope_roughness"``) to its evaluation;
+    where ``paper`` has the same key, the paper's figures are listed beside ours.
+    """
+    paper = PAPER if paper is None else paper
+    lines = [
+        "| experiment | method | source | precision | sensitivity | accuracy | mIoU | screened |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, ev in results.items():
+        for unc in ("without", "with"):
+            ours = ev.pooled[unc]
+            ns = ev.pooled[f"{unc}_noshadow"]
+            cells = [f"{_pct(ours[m])} ({_pct(ns[m])})" for m in METRICS]
+            scr = _pct(ours["screening_rate"])
+            lines.append(
+                f"| {name} | {unc} uncertainty | bennu-hd | " + " | ".join(cells) + f" | {scr} |"
+            )
+            ref = paper.get(name)
+            if ref:
+                pc = [f"{ref[unc][m]:.2f} ({ref[unc + '_noshadow'][m]:.2f})" for m in METRICS]
+                lines.append(f"| {name} | {unc} uncertainty | paper | " + " | ".join(pc) + " | |")
+    return "\n".join(lines) + "\n"
+
+
+def _per_image_figure(ev: Evaluation, title: str) -> np.ndarray:
+    panels = []
+    for key, axis in PER_IMAGE_AXES:
+        x = np.array([r[key] for r in ev.per_image], float)
+        for metric in ("precision", "sensitivity", "accuracy"):
+            series = {
+                unc: (x, np.array([r[f"{unc}/{metric}"] for r in ev.per_image], float))
+                for unc in ("without", "with")
+            }
+            panels.append(viz.scatter_panel(series, title=f"{metric} vs {axis}", xlabel=axis))
+    fig = viz.grid(panels, 3)
+    return viz.titled(fig, title)
+
+
+def _example_panel(ex: dict[str, Any], threshold: float, size: int = 256) -> np.ndarray:
+    img = viz.fit(viz.to_rgb(ex["image"]), size)
+    base = viz.to_rgb(ex["image"])
+    without = viz.blend(base, viz.confusion_rgb(ex["pred_without"], ex["label"]), 0.6)
+    with_u = viz.blend(base, viz.confusion_rgb(ex["pred_with"], ex["label"]), 0.6)
+    ent = viz.colorize(ex["entropy"], 0.0, LN2)
+    cells = [
+        viz.titled(img, f"frame {ex['index']} (GSD {ex['gsd_m']:.3f} m)"),
+        viz.titled(viz.fit(without, size), "without uncertainty"),
+        viz.titled(viz.fit(with_u, size), "with uncertainty"),
+        viz.titled(viz.fit(ent, size), f"entropy (threshold {threshold:.3f})"),
+    ]
+    return viz.grid(cells, 4)
+
+
+def _legend(width: int) -> np.ndarray:
+    bar = np.full((26, width, 3), 20, np.uint8)
+    x = 8
+    for name, colour in viz.PAPER_COLOURS.items():
+        cv2.rectangle(bar, (x, 7), (x + 14, 21), colour, -1)
+        label = name.replace("_", " ")
+        cv2.putText(bar, label, (x + 20, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1,
+                    cv2.LINE_AA)  # fmt: skip
+        x += 28 + 9 * len(label)
+    return bar
+
+
+def write_report(
+    results: dict[str, Evaluation],
+    out_dir: str | os.PathLike[str],
+    *,
+    name: str,
+    notes: str = "",
+) -> dict[str, Path]:
+    """Write ``<name>.json``, ``<name>.md``, per-image plots and qualitative panels.
+
+    Returns the paths written, keyed by kind. ``notes`` (Markdown) goes under the table.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    payload = {
+        "results": {k: ev.to_dict() for k, ev in results.items()},
+        "paper": {k: PAPER[k] for k in results if k in PAPER},
+    }
+    paths["json"] = out / f"{name}.json"
+    write_atomic(paths["json"], json.dumps(payload, indent=1, allow_nan=True).encode())
+    md = [f"# {name}\n", markdown_table(results), ""]
+    for key, ev in results.items():
+        slug = key.replace("/", "_")
+        fig = _per_image_figure(ev, f"{key}: per-image metrics (orange with, green without)")
+        paths[f"per_image/{key}"] = viz.save_png(out / f"{slug}_per_image.png", fig)
+        if ev.examples:
+            rows = [_example_panel(ex, ev.threshold) for ex in ev.examples]
+            width = max(r.shape[1] for r in rows)
+            panel = viz.grid([*rows, _legend(width)], 1)
+            paths[f"examples/{key}"] = viz.save_png(out / f"{slug}_examples.png", panel)
+        extra = ", ".join(f"{k} {v:.4g}" for k, v in ev.extra.items() if k != "pixels")
+        md.append(
+            f"- **{key}**: {len(ev.per_image)} frames of `{ev.dataset}`, {ev.samples} MC "
+            f"samples, entropy threshold {ev.threshold:.4f} nats; {extra}. "
+            f"Plots: `{slug}_per_image.png`, `{slug}_examples.png`."
+        )
+    if notes:
+        md += ["", notes]
+    paths["md"] = out / f"{name}.md"
+    write_atomic(paths["md"], ("\n".join(md) + "\n").encode())
+    return paths

@@ -1,0 +1,193 @@
+"""The paper's evaluation, the shipped checkpoint and the perception CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hd_gym.cli import main
+from hd_gym.dataset import Dataset, generate_dataset
+from perception import DEFAULT_CHECKPOINT, export_checkpoint, load_default, mc_predict, screen
+from perception.bicnet import BICNet
+from perception.evaluate import PAPER, evaluate, markdown_table, write_report
+from perception.metrics import SafetyCounts
+from perception.train import TrainConfig, load_checkpoint, train
+
+SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("eval_data")
+    return generate_dataset(root / "sandpiper", site="sandpiper", frames=3, seed=3, **SMALL)
+
+
+@pytest.fixture(scope="module")
+def model() -> BICNet:
+    torch.manual_seed(0)
+    return BICNet().eval()
+
+
+def test_pooled_metrics_equal_the_sum_of_per_frame_counts(data: Path, model: BICNet) -> None:
+    threshold = 0.6
+    ev = evaluate(model, data, threshold=threshold, samples=2, seed=5, progress=False)
+    ds = Dataset(data)
+    totals = {v: SafetyCounts() for v in ("without", "with", "with_noshadow")}
+    for k, f in enumerate(ds):
+        res = mc_predict(model, f.image, samples=2, seed=5 + k)  # the documented seeding
+        pred, scr = screen(res.prob_safe, res.entropy, threshold)
+        lab_ns = np.where(f.shadow, np.uint8(255), f.label)
+        totals["without"] += SafetyCounts.from_arrays(res.prob_safe > 0.5, f.label)
+        totals["with"] += SafetyCounts.from_arrays(pred, f.label, scr)
+        totals["with_noshadow"] += SafetyCounts.from_arrays(pred, lab_ns, scr)
+    for v, c in totals.items():
+        m = c.metrics()
+        for key in ("precision", "sensitivity", "accuracy", "miou", "screening_rate"):
+            a, b = ev.pooled[v][key], float(m[key])
+            assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b), (v, key)
+    assert len(ev.per_image) == len(ds)
+    assert {"gsd_m", "viewing_angle_deg", "visibility_ratio"} <= set(ev.per_image[0])
+    # shadowed pixels leave the labelled set
+    shadow_lab = sum(int(((f.label != 255) & f.shadow).sum()) for f in ds)
+    assert ev.pooled["with"]["labelled"] - ev.pooled["with_noshadow"]["labelled"] == shadow_lab
+
+
+def test_evaluation_is_seeded(data: Path, model: BICNet) -> None:
+    a = evaluate(model, data, threshold=0.5, samples=2, seed=1, progress=False)
+    b = evaluate(model, data, threshold=0.5, samples=2, seed=1, progress=False)
+    c = evaluate(model, data, threshold=0.5, samples=2, seed=2, progress=False)
+    assert a.pooled == b.pooled
+    assert a.extra["ece"] != c.extra["ece"]
+
+
+def test_other_label_mode_and_report_files(data: Path, model: BICNet, tmp_path: Path) -> None:
+    sr = evaluate(model, data, threshold=0.5, samples=2, progress=False)
+    ro = evaluate(model, data, threshold=0.5, samples=2, mode="roughness_only", progress=False)
+    assert ro.mode == "roughness_only"
+    assert sr.pooled["without"]["labelled"] == ro.pooled["without"]["labelled"]
+    assert sr.pooled["without"]["true_safe"] != ro.pooled["without"]["true_safe"] or (
+        sr.pooled["without"]["false_safe"] != ro.pooled["without"]["false_safe"]
+    )
+    paths = write_report({"sandpiper/slope_roughness": sr}, tmp_path, name="exp")
+    payload = json.loads(paths["json"].read_text())
+    assert payload["paper"]["sandpiper/slope_roughness"]["with"]["precision"] == 76.98
+    md = paths["md"].read_text()
+    assert "76.98 (77.67)" in md and "bennu-hd" in md
+    for key in ("per_image/sandpiper/slope_roughness", "examples/sandpiper/slope_roughness"):
+        assert paths[key].stat().st_size > 1000
+
+
+def test_markdown_table_puts_shadow_ignored_figures_in_parentheses(
+    data: Path, model: BICNet
+) -> None:
+    ev = evaluate(model, data, threshold=math.log(2), samples=2, progress=False)
+    table = markdown_table({"tag/nko": ev})
+    ours = ev.pooled["with"]
+    ns = ev.pooled["with_noshadow"]
+    assert f"{100 * ours['precision']:.2f} ({100 * ns['precision']:.2f})" in table
+    assert f"{PAPER['tag/nko']['with']['precision']:.2f}" in table
+
+
+def test_bad_inputs_are_named(data: Path, model: BICNet, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        evaluate(model, tmp_path / "nope", threshold=0.5)
+    with pytest.raises(ValueError, match="threshold"):
+        evaluate(model, data, threshold=2.0)
+    bare = tmp_path / "unlabelled"
+    shutil.copytree(data, bare)
+    for p in bare.glob("frames/*_label*.png"):
+        p.unlink()
+    with pytest.raises(ValueError, match="no labels"):
+        evaluate(model, bare, threshold=0.5)
+    with pytest.raises(ValueError, match="hazard mode"):
+        evaluate(model, data, threshold=0.5, mode="slopes")
+
+
+def test_shipped_checkpoint_loads_without_download() -> None:
+    assert DEFAULT_CHECKPOINT.is_file()
+    assert DEFAULT_CHECKPOINT.stat().st_size < 40e6
+    model, meta = load_default()
+    assert isinstance(model, BICNet) and not model.training
+    assert 0.0 < meta["entropy_threshold"] < math.log(2)
+    assert meta["provenance"]
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
+def test_export_keeps_predictions_and_rejects_unfinished(data: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig(train_dirs=(str(data),), val_dirs=(str(data),), epochs=1, batch_size=2,
+                      crop_size=32, mc_samples=2, threshold_images=2)  # fmt: skip
+    run = tmp_path / "run"
+    train(cfg, run, progress=False, stop_after=None)
+    out = export_checkpoint(run / "last.pt", tmp_path / "ship.pt", provenance="test run")
+    assert out.stat().st_size < (run / "last.pt").stat().st_size / 2
+    full, _ = load_checkpoint(run / "last.pt")
+    slim, meta = load_checkpoint(out)
+    assert meta["provenance"] == "test run"
+    img = Dataset(data)[0].image
+    a = mc_predict(full, img, samples=2, seed=0).prob_safe
+    b = mc_predict(slim, img, samples=2, seed=0).prob_safe
+    assert np.abs(a - b).max() < 2e-2  # float16 weights
+    ck = torch.load(run / "last.pt", weights_only=True)
+    ck["entropy_threshold"] = None
+    torch.save(ck, tmp_path / "unfinished.pt")
+    with pytest.raises(ValueError, match="entropy threshold"):
+        export_checkpoint(tmp_path / "unfinished.pt", tmp_path / "x.pt", provenance="x")
+
+
+def test_label_mode_trains_on_the_other_labels(data: Path, tmp_path: Path) -> None:
+    base = dict(train_dirs=(str(data),), val_dirs=(str(data),), epochs=1, batch_size=2,
+                crop_size=32, mc_samples=2, threshold_images=2)  # fmt: skip
+    train(TrainConfig(**base), tmp_path / "a", progress=False)
+    train(TrainConfig(**base, label_mode="roughness_only"), tmp_path / "b", progress=False)
+    _, ma = load_checkpoint(tmp_path / "a" / "last.pt")
+    _, mb = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert ma["history"][0]["train_loss"] != mb["history"][0]["train_loss"]
+    with pytest.raises(ValueError, match="label_mode"):
+        TrainConfig(**base, label_mode="bumpy")
+
+
+def test_cli_evaluate_writes_report(data: Path, tmp_path: Path, capsys) -> None:
+    assert main(["evaluate", "--data", str(data), "--out", str(tmp_path), "--samples", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "with uncertainty: precision" in out
+    assert (tmp_path / f"{data.name}.md").is_file()
+    assert main(["evaluate", "--data", str(tmp_path / "none"), "--out", str(tmp_path)]) != 0
+
+
+def test_experiments_reuse_the_shipped_run_only_on_identical_data(
+    data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import perception.experiments as ex
+
+    cfg = TrainConfig(train_dirs=(str(data),), val_dirs=(str(data),), epochs=1, batch_size=2,
+                      crop_size=32, mc_samples=2, threshold_images=2)  # fmt: skip
+    train(cfg, tmp_path / "run", progress=False)
+    shipped = export_checkpoint(tmp_path / "run" / "last.pt", tmp_path / "ship.pt",
+                                provenance="test")  # fmt: skip
+    monkeypatch.setattr(ex, "DEFAULT_CHECKPOINT", shipped)
+    spec = ex.RunSpec("s", ("sandpiper",), "sandpiper", epochs=1)
+    runs = tmp_path / "runs"
+    assert ex.trained_checkpoint(spec, data.parent, runs, progress=False) == shipped
+    assert not (runs / "s").exists()  # nothing trained
+    # another label mode, another epoch count or an edited manifest: not the same run
+    assert not ex._is_shipped_run(ex.RunSpec("s", ("sandpiper",), "sandpiper", "roughness_only",
+                                             epochs=1), data.parent, 1, 0)  # fmt: skip
+    assert not ex._is_shipped_run(spec, data.parent, 2, 0)
+    copy = tmp_path / "copy" / "sandpiper"
+    shutil.copytree(data, copy)
+    (copy / "manifest.json").write_text((copy / "manifest.json").read_text() + "\n")
+    assert not ex._is_shipped_run(spec, copy.parent, 1, 0)

@@ -1,0 +1,586 @@
+"""Precompute the per-level views that the replay source crops: ``bennu-hd precompute``.
+
+For every scene (site, terrain seed, sun) and every descent level ``k`` one wide nadir *level
+view* is rendered from the altitude of that level (GSD ``gsd_schedule[k]`` at the DEM centre,
+the focal length in pixels of the env's camera at ``image_size`` px), wide enough that every
+view centre the env can reach at that level (start jitter + divert budget) plus half a view fits
+in it, and clipped to the DEM. BICNet MC dropout runs once over the whole level view. The
+replay source (:mod:`hd_gym.envs.replay`) then serves each view as a crop of these arrays.
+
+Layout of a store directory::
+
+    manifest.json                       format, config, arguments, scene list, completeness
+    scenes/<site>-<NNNN>/scene.json     the scene's draw, DEM geometry and level cameras;
+                                        written last (the directory is renamed into place)
+    scenes/<site>-<NNNN>/safe.npy       (H, W) uint8 ALHAT map of the hazard mode at DEM
+                                        resolution: 1 safe, 0 unsafe, 255 invalid cell
+    scenes/<site>-<NNNN>/elevation.npy  (H, W) float32 DEM heights (for the crop centre)
+    scenes/<site>-<NNNN>/level<k>/      image u8, prob_safe / entropy / mutual_info float32,
+                                        label u8, points float32 (M, M, 3), valid bool and
+                                        lit_sum int32 (M+1, M+1), the summed-area table of
+                                        the sunlit pixels (visibility ratio of any crop)
+
+Every array is an uncompressed ``.npy`` so the reader memory-maps it. A scene is written into
+``scenes/.tmp-<name>`` and renamed into place, so a scene directory is complete or absent; an
+interrupted run resumes with the scenes it lacks. Scene ``i`` of ``site`` draws everything
+from ``SeedSequence([seed, crc32(site), i])``, so the same arguments give bit-identical files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.util
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import zlib
+from collections.abc import Mapping
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from hd_gym.files import json_bytes, write_atomic
+
+__all__ = [
+    "FORMAT",
+    "LevelCamera",
+    "ReplayConfig",
+    "SceneDraw",
+    "add_parser",
+    "checkpoint_sha256",
+    "default_checkpoint_path",
+    "default_gsd_schedule",
+    "draw_scene",
+    "level_size",
+    "main",
+    "precompute",
+    "scene_name",
+]
+
+FORMAT = "bennu-hd-replay-1"
+LEVEL_FILES = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid",
+               "lit_sum")  # fmt: skip
+SCENE_FILES = ("safe", "elevation")
+EDGE_MARGIN_PX = 4  # extra pixels around the reachable views (rounding)
+
+
+def default_gsd_schedule(steps: int) -> tuple[float, ...]:
+    """The env's default schedule: ``steps`` GSDs (m/px) geometric from 0.10 down to 0.05."""
+    from hd_gym.envs.config import default_gsd_schedule as env_default
+
+    if int(steps) != steps or steps < 1:
+        raise ValueError(f"descent_steps must be a positive integer, got {steps}")
+    return env_default(int(steps))
+
+
+def default_checkpoint_path() -> Path:
+    """Path of the shipped BICNet checkpoint, found without importing torch."""
+    spec = importlib.util.find_spec("perception")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("the perception package is not installed")
+    return Path(next(iter(spec.submodule_search_locations))) / "weights" / "bicnet_default.pt"
+
+
+def checkpoint_sha256(checkpoint: str | os.PathLike[str] | None) -> str:
+    """sha256 (hex) of a checkpoint file (None: the shipped default)."""
+    p = default_checkpoint_path() if checkpoint is None else Path(checkpoint).expanduser()
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"checkpoint {p}: no such file; pass the path of a checkpoint written by "
+            "`bennu-hd train` (or none for the shipped default)"
+        )
+    h = hashlib.sha256()
+    with open(p, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _get(config: Any, key: str, default: Any) -> Any:
+    if config is None:
+        return default
+    if isinstance(config, Mapping):
+        value = config.get(key, default)
+    else:
+        value = getattr(config, key, default)
+    return default if value is None and default is not None else value
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """The env settings that decide a replay store's content (and must match the env's)."""
+
+    image_size: int = 256
+    gsd_schedule: tuple[float, ...] = field(default_factory=lambda: default_gsd_schedule(3))
+    hazard_mode: str = "slope_roughness"
+    camera: str = "samcam"
+    renderer: str = "pyrender"
+    extent_m: float = 51.2
+    resolution_m: float = 0.05
+    start_jitter_m: float = 2.0
+    divert_budget_m: float = 10.0
+    sun_incidence_deg: tuple[float, float] = (30.0, 75.0)
+    mc_samples: int = 8
+    checkpoint: str | None = None
+
+    def __post_init__(self) -> None:
+        if int(self.image_size) != self.image_size or self.image_size < 8:
+            raise ValueError(f"image_size must be an integer >= 8, got {self.image_size}")
+        if not self.gsd_schedule or not all(math.isfinite(g) and g > 0
+                                            for g in self.gsd_schedule):  # fmt: skip
+            raise ValueError(f"gsd_schedule must be positive GSDs, got {self.gsd_schedule}")
+        if int(self.mc_samples) != self.mc_samples or self.mc_samples < 1:
+            raise ValueError(f"mc_samples must be a positive integer, got {self.mc_samples}")
+        for name in ("extent_m", "resolution_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("start_jitter_m", "divert_budget_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def from_config(cls, config: Any = None, **overrides: Any) -> ReplayConfig:
+        """The replay settings of an env config (a dict or an object with attributes).
+
+        Missing keys take the env defaults; without ``gsd_schedule`` the schedule is the
+        default geometric 0.10 -> 0.05 m/px over ``descent_steps`` levels.
+        """
+        d = cls()
+        sched = overrides.pop("gsd_schedule", None) or _get(config, "gsd_schedule", None)
+        steps = overrides.pop("descent_steps", None) or _get(config, "descent_steps", None)
+        if sched is None:
+            sched = default_gsd_schedule(int(steps) if steps else 3)
+        elif steps is not None and int(steps) != len(sched):
+            raise ValueError(f"gsd_schedule has {len(sched)} levels but descent_steps={steps}")
+        vals: dict[str, Any] = {}
+        for f in ("image_size", "hazard_mode", "camera", "renderer", "extent_m", "resolution_m",
+                  "start_jitter_m", "divert_budget_m", "sun_incidence_deg", "mc_samples",
+                  "checkpoint"):  # fmt: skip
+            vals[f] = overrides.pop(f) if f in overrides else _get(config, f, getattr(d, f))
+        if overrides:
+            raise TypeError(f"unknown replay settings {sorted(overrides)}")
+        ckpt = vals["checkpoint"]
+        return cls(
+            image_size=int(vals["image_size"]),
+            gsd_schedule=tuple(float(g) for g in sched),
+            hazard_mode=str(vals["hazard_mode"]),
+            camera=str(vals["camera"]).strip().lower(),
+            renderer=str(vals["renderer"]),
+            extent_m=float(vals["extent_m"]),
+            resolution_m=float(vals["resolution_m"]),
+            start_jitter_m=float(vals["start_jitter_m"]),
+            divert_budget_m=float(vals["divert_budget_m"]),
+            sun_incidence_deg=tuple(float(v) for v in vals["sun_incidence_deg"]),
+            mc_samples=int(vals["mc_samples"]),
+            checkpoint=None if ckpt is None else str(ckpt),
+        )
+
+    @property
+    def descent_steps(self) -> int:
+        """Number of descent levels D."""
+        return len(self.gsd_schedule)
+
+    @property
+    def reach_m(self) -> float:
+        """Largest offset of a view centre from the DEM centre along x or y."""
+        return self.start_jitter_m + self.divert_budget_m
+
+    def store_dict(self, sha256: str, entropy_threshold: float) -> dict[str, Any]:
+        """What the manifest records: every setting but the checkpoint path, plus its hash."""
+        d = asdict(self)
+        d.pop("checkpoint")
+        d["gsd_schedule"] = list(self.gsd_schedule)
+        d["sun_incidence_deg"] = list(self.sun_incidence_deg)
+        d["descent_steps"] = self.descent_steps
+        d["checkpoint_sha256"] = sha256
+        d["entropy_threshold"] = float(entropy_threshold)
+        return d
+
+
+def _ceil32(x: float) -> int:
+    return int(32 * math.ceil(x / 32.0 - 1e-9))
+
+
+def level_size(
+    cfg: ReplayConfig,
+    level: int,
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    center_z: float,
+    focal_px: float,
+) -> int:
+    """Side M (px, a multiple of 32) of the level view of ``level`` over a DEM.
+
+    The camera looks straight down from ``gsd * focal_px`` above ``(0, 0, center_z)``; a
+    surface point ``(x, y, z)`` appears ``focal_px * x / depth`` px off the image centre, so
+    relief nearer the camera spreads outwards. M covers the image of every view centre
+    within ``reach_m`` of the DEM centre per axis plus half a view and a margin, but no more
+    than the image of the whole DEM; never less than one view. ``x``, ``y``, ``z`` are the
+    DEM's cell coordinates and heights (any shape).
+    """
+    gsd = cfg.gsd_schedule[level]
+    height = gsd * focal_px + center_z  # camera z
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = height - z
+        off = focal_px * np.maximum(np.abs(x), np.abs(y)) / depth
+        ok = np.isfinite(off) & (depth > 0)
+        reach = ok & (np.abs(x) <= cfg.reach_m) & (np.abs(y) <= cfg.reach_m)
+    dem_half = float(off[ok].max()) if ok.any() else 0.0
+    centre_half = float(off[reach].max()) if reach.any() else 0.0
+    need = centre_half + cfg.image_size / 2 + EDGE_MARGIN_PX
+    half = min(need, dem_half + EDGE_MARGIN_PX)
+    return max(_ceil32(2 * half), _ceil32(cfg.image_size))
+
+
+def scene_name(site: str, index: int) -> str:
+    """Directory name of scene ``index`` of ``site``."""
+    return f"{site}-{index:04d}"
+
+
+@dataclass(frozen=True)
+class SceneDraw:
+    """Everything drawn for one stored scene."""
+
+    site: str
+    index: int
+    scene_seed: int
+    sun_incidence_deg: float
+    sun_azimuth_deg: float
+    level_seeds: tuple[int, ...]
+
+    @property
+    def name(self) -> str:
+        """The scene's directory name."""
+        return scene_name(self.site, self.index)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly form (manifest row)."""
+        d = asdict(self)
+        d["level_seeds"] = list(self.level_seeds)
+        d["name"] = self.name
+        return d
+
+
+def draw_scene(cfg: ReplayConfig, site: str, index: int, seed: int) -> SceneDraw:
+    """Scene ``index`` of ``site``: terrain seed, sun and per-level seeds (render + MC)."""
+    ss = np.random.SeedSequence([int(seed), zlib.crc32(site.encode()), int(index)])
+    rng = np.random.default_rng(ss)
+    scene_seed = int(rng.integers(0, 2**31 - 1))
+    lo, hi = cfg.sun_incidence_deg
+    inc = float(rng.uniform(lo, hi))
+    az = float(rng.uniform(0.0, 360.0))
+    seeds = tuple(int(s) for s in rng.integers(0, 2**31 - 1, cfg.descent_steps))
+    return SceneDraw(site, int(index), scene_seed, inc, az, seeds)
+
+
+@dataclass(frozen=True)
+class LevelCamera:
+    """The nadir camera of one level view: (M, M) pixels with the env camera's focal length."""
+
+    level: int
+    gsd_m: float
+    size: int
+    focal_px: float
+    position: tuple[float, float, float]
+    rotation: tuple[tuple[float, float, float], ...]  # site-from-camera, rows
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly form."""
+        return {"level": self.level, "gsd_m": self.gsd_m, "size": self.size,
+                "focal_px": self.focal_px, "position": list(self.position),
+                "rotation": [list(r) for r in self.rotation]}  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ rendering
+
+_WORKER: dict[str, Any] = {}  # per process: renderer (a GL context) and model
+
+
+def _resources(cfg: ReplayConfig) -> tuple[Any, Any]:
+    from hd_gym.envs.live import load_model
+    from hd_gym.render import make_renderer
+
+    key = f"{cfg.renderer}|{cfg.checkpoint}"
+    if _WORKER.get("key") != key:
+        _WORKER["renderer"] = make_renderer(cfg.renderer)
+        _WORKER["model"] = load_model(cfg.checkpoint, "cpu")[0]
+        _WORKER["key"] = key
+    return _WORKER["renderer"], _WORKER["model"]
+
+
+def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
+    """Render, perceive and write one scene; returns its name (a worker's unit of work)."""
+    from dataclasses import replace
+
+    from hd_gym.camera import get_camera, place_camera
+    from hd_gym.scene import Scene, Sun
+    from perception import mc_predict
+
+    renderer, model = _resources(cfg)
+    scene = Scene.from_site(draw.site, draw.scene_seed, extent_m=cfg.extent_m,
+                            resolution_m=cfg.resolution_m)  # fmt: skip
+    hz = scene.hazard(cfg.hazard_mode)
+    sun = Sun(draw.sun_incidence_deg, draw.sun_azimuth_deg)
+    z0 = float(scene.surface_at(np.zeros(1), np.zeros(1))[0][0])
+    base = get_camera(cfg.camera, cfg.image_size)
+    dx, dy = scene.dem.xy()
+    final = Path(scenes_dir) / draw.name
+    tmp = Path(scenes_dir) / f".tmp-{draw.name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    safe = np.where(hz.valid, hz.safe.astype(np.uint8), np.uint8(255)).astype(np.uint8)
+    np.save(tmp / "safe.npy", safe)
+    np.save(tmp / "elevation.npy", scene.dem.elevation.astype(np.float32))
+    levels = []
+    for k, gsd in enumerate(cfg.gsd_schedule):
+        m = level_size(cfg, k, dx, dy, scene.dem.elevation, z0, base.focal_px)
+        # same focal length in pixels as the env camera at image_size: the same altitude
+        cam_m = replace(base, width=m, height=m,
+                        focal_length_mm=base.focal_length_mm * cfg.image_size / m)  # fmt: skip
+        pose = place_camera(cam_m, np.array([0.0, 0.0, z0]), gsd_m=float(gsd))
+        frame = renderer.render(scene, cam_m, pose, sun, seed=draw.level_seeds[k],
+                                modes=(cfg.hazard_mode,))  # fmt: skip
+        mc = mc_predict(model, frame.image, samples=cfg.mc_samples, seed=draw.level_seeds[k],
+                        device="cpu")  # fmt: skip
+        points = np.ascontiguousarray(frame.points, np.float32)
+        valid = np.all(np.isfinite(points), axis=-1)
+        lit = valid & ~frame.shadow
+        lit_sum = np.zeros((m + 1, m + 1), np.int32)
+        lit_sum[1:, 1:] = np.cumsum(np.cumsum(lit, axis=0, dtype=np.int32), axis=1)
+        arrays = {
+            "image": np.asarray(frame.image, np.uint8),
+            "prob_safe": np.asarray(mc.prob_safe, np.float32),
+            "entropy": np.asarray(mc.entropy, np.float32),
+            "mutual_info": np.asarray(mc.mutual_info, np.float32),
+            "label": np.asarray(frame.label(cfg.hazard_mode), np.uint8),
+            "points": points,
+            "valid": valid,
+            "lit_sum": lit_sum,
+        }
+        d = tmp / f"level{k}"
+        d.mkdir()
+        for name in LEVEL_FILES:
+            np.save(d / f"{name}.npy", np.ascontiguousarray(arrays[name]))
+        lc = LevelCamera(k, float(gsd), m, float(cam_m.focal_px),
+                         tuple(float(v) for v in pose.position),
+                         tuple(tuple(float(v) for v in row) for row in pose.rotation))  # fmt: skip
+        levels.append({**lc.to_dict(), "frame_gsd_m": frame.gsd_m,
+                       "imaging_depth_m": frame.imaging_depth_m,
+                       "visibility_ratio": frame.visibility_ratio, "gain": frame.gain})  # fmt: skip
+    d = scene.dem
+    meta = {
+        "format": FORMAT,
+        **draw.to_dict(),
+        "dem": {"x0": d.x0, "y0": d.y0, "resolution": d.resolution, "shape": list(d.shape)},
+        "center_z": z0,
+        "safe_fraction": hz.safe_fraction,
+        "levels": levels,
+    }
+    write_atomic(tmp / "scene.json", json_bytes(meta))
+    if final.exists():  # an incomplete leftover (complete scenes are never redone)
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    return draw.name
+
+
+# ------------------------------------------------------------------------------- manifest
+
+
+def scene_complete(scenes_dir: Path, name: str) -> bool:
+    """Whether a scene directory was renamed into place (its scene.json exists)."""
+    return (scenes_dir / name / "scene.json").is_file()
+
+
+def _manifest(arguments: dict, config: dict, draws: list[SceneDraw], done: set[str]) -> dict:
+    return {
+        "format": FORMAT,
+        "terrain_version": _terrain_version(),
+        "arguments": arguments,
+        "config": config,
+        "scene_count": len(draws),
+        "complete": all(s.name in done for s in draws),
+        "scenes": [{**s.to_dict(), "complete": s.name in done} for s in draws],
+    }
+
+
+def _terrain_version() -> str:
+    from hd_gym.terrain import TERRAIN_VERSION
+
+    return TERRAIN_VERSION
+
+
+def _check_existing(out: Path, arguments: dict, config: dict) -> None:
+    path = out / "manifest.json"
+    if not path.exists():
+        if out.exists() and any(out.iterdir()):
+            raise ValueError(f"{out} exists, is not empty and is not a replay store (no "
+                             "manifest.json): choose another directory")  # fmt: skip
+        return
+    try:
+        old = json.loads(path.read_text())
+        old_args, old_cfg = old["arguments"], old["config"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"unreadable replay manifest {path}: {exc}") from exc
+    if old.get("format") != FORMAT:
+        raise ValueError(f"{out} holds format {old.get('format')!r}, not {FORMAT!r}: choose "
+                         "another directory")  # fmt: skip
+    for label, new, prev in (("argument", arguments, old_args), ("setting", config, old_cfg)):
+        for key in sorted(set(new) | set(prev)):
+            if json.dumps(new.get(key)) != json.dumps(prev.get(key)):
+                raise ValueError(
+                    f"{out} was precomputed with {label} {key}={prev.get(key)!r}; this call has "
+                    f"{key}={new.get(key)!r}: use the same arguments to resume, or another "
+                    "directory"
+                )
+
+
+def precompute(
+    out_dir: str | os.PathLike[str],
+    *,
+    sites: list[str] | tuple[str, ...] | str,
+    scenes_per_site: int,
+    seed: int,
+    config: Any = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> Path:
+    """Write (or complete) a replay store of ``scenes_per_site`` scenes per site; returns it.
+
+    ``config`` is the env config (dict or attribute object; missing keys take the env
+    defaults, see :class:`ReplayConfig`). Re-running with the same arguments completes a
+    partial store and skips complete scenes; other arguments (or settings) on an existing
+    store raise ValueError. ``workers > 1`` renders whole scenes in spawned processes.
+    """
+    from hd_gym import terrain
+    from hd_gym.envs.live import load_model
+
+    if isinstance(sites, str):
+        sites = [s for s in sites.split(",") if s.strip()]
+    site_list = [str(s).strip().lower() for s in sites]
+    if not site_list:
+        raise ValueError("no sites given")
+    for s in site_list:
+        if s not in terrain.SITES:
+            raise ValueError(f"unknown site {s!r}; choose from {', '.join(terrain.SITES)}")
+    if len(set(site_list)) != len(site_list):
+        raise ValueError(f"sites repeat: {site_list}")
+    if int(scenes_per_site) != scenes_per_site or scenes_per_site < 1:
+        raise ValueError(f"scenes_per_site must be a positive integer, got {scenes_per_site}")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed}")
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers}")
+    cfg = ReplayConfig.from_config(config)
+    sha = checkpoint_sha256(cfg.checkpoint)
+    _, threshold = load_model(cfg.checkpoint, "cpu")
+    arguments = {"sites": site_list, "scenes_per_site": int(scenes_per_site), "seed": int(seed)}
+    stored = cfg.store_dict(sha, threshold)
+    out = Path(out_dir)
+    _check_existing(out, arguments, stored)
+    scenes_dir = out / "scenes"
+    scenes_dir.mkdir(parents=True, exist_ok=True)
+    for leftover in scenes_dir.glob(".tmp-*"):  # an interrupted scene: redo it
+        shutil.rmtree(leftover, ignore_errors=True)
+    draws = [draw_scene(cfg, s, i, seed) for s in site_list for i in range(scenes_per_site)]
+    done = {d.name for d in draws if scene_complete(scenes_dir, d.name)}
+    manifest_path = out / "manifest.json"
+    write_atomic(manifest_path, json_bytes(_manifest(arguments, stored, draws, done)))
+    todo = [d for d in draws if d.name not in done]
+    bar = tqdm(total=len(draws), initial=len(draws) - len(todo), desc="replay scenes",
+               unit="scene", disable=not progress)  # fmt: skip
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for d in todo:
+                done.add(_render_scene(cfg, d, str(scenes_dir)))
+                bar.update()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as ex:
+                futures = [ex.submit(_render_scene, cfg, d, str(scenes_dir)) for d in todo]
+                for fut in as_completed(futures):
+                    done.add(fut.result())
+                    bar.update()
+    finally:
+        bar.close()
+        write_atomic(manifest_path, json_bytes(_manifest(arguments, stored, draws, done)))
+    return out
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``bennu-hd precompute`` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "precompute", help="precompute the per-level views of the replay env source",
+        description="Render and perceive the level views that BennuHD-v0 with "
+        "source='replay' crops; resumes an interrupted store.",
+    )  # fmt: skip
+    p.add_argument("out", type=Path, help="store directory")
+    p.add_argument("--sites", default="nightingale,kingfisher,osprey,sandpiper",
+                   help="comma-separated TAG-site presets")  # fmt: skip
+    p.add_argument("--scenes", type=int, default=8, help="scenes per site")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=256, help="env view side S in px")
+    p.add_argument("--descent-steps", type=int, default=3, help="descent levels D")
+    p.add_argument(
+        "--hazard-mode", default="slope_roughness", choices=("slope_roughness", "roughness_only")
+    )
+    p.add_argument("--checkpoint", default=None, help="BICNet checkpoint (default: shipped)")
+    p.add_argument("--mc-samples", type=int, default=8, help="MC-dropout passes T")
+    p.add_argument("--extent", type=float, default=51.2, help="DEM side in metres")
+    p.add_argument("--resolution", type=float, default=0.05, help="metres per DEM cell")
+    p.add_argument(
+        "--gsd-schedule",
+        default=None,
+        help="comma-separated GSDs in m/px (default: geometric 0.10 -> 0.05)",
+    )
+    p.add_argument("--camera", default="samcam", choices=("polycam", "mapcam", "samcam"))
+    p.add_argument("--renderer", default="pyrender", choices=("pyrender", "raycast"))
+    p.add_argument("--start-jitter", type=float, default=2.0, help="metres (env start_jitter_m)")
+    p.add_argument("--divert-budget", type=float, default=10.0, help="metres (env divert_budget_m)")
+    p.add_argument("--sun-incidence", default="30,75", help="low,high degrees")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``bennu-hd precompute`` from parsed arguments; prints the store and returns 0."""
+    from hd_gym.envs.config import make_config
+
+    config = make_config(
+        image_size=args.image_size,
+        descent_steps=args.descent_steps,
+        hazard_mode=args.hazard_mode,
+        checkpoint=args.checkpoint,
+        mc_samples=args.mc_samples,
+        extent_m=args.extent,
+        resolution_m=args.resolution,
+        gsd_schedule=None
+        if args.gsd_schedule is None
+        else tuple(float(g) for g in args.gsd_schedule.split(",")),
+        camera=args.camera,
+        renderer=args.renderer,
+        start_jitter_m=args.start_jitter,
+        divert_budget_m=args.divert_budget,
+        sun_incidence_deg=tuple(float(v) for v in args.sun_incidence.split(",")),
+    )
+    out = precompute(args.out, sites=args.sites, scenes_per_site=args.scenes, seed=args.seed,
+                     config=config, workers=args.workers,
+                     progress=not args.no_progress)  # fmt: skip
+    m = json.loads((out / "manifest.json").read_text())
+    first = json.loads((out / "scenes" / m["scenes"][0]["name"] / "scene.json").read_text())
+    sizes = [lv["size"] for lv in first["levels"]]
+    print(f"{out}: {m['scene_count']} scenes, complete={m['complete']}, level views of "
+          f"{first['name']}: {sizes} px")  # fmt: skip
+    return 0

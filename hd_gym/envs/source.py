@@ -1,0 +1,76 @@
+"""What the environment sees: one descent view, and the sources that produce views.
+
+A *view* is one nadir image of the surface at one descent level with BICNet's MC-dropout maps
+over it and the geometry to turn a pixel into a site-frame point. A *view source* makes the
+scenes of episodes and the views inside them; :class:`BennuHDEnv` only talks to this protocol,
+so the live path (render + perceive every step) and the replay path (crops of precomputed
+per-level views) are interchangeable.
+
+Conventions: site frame as in ``docs/architecture.md`` (+z opposite gravity, metres); image
+row 0 is the top of the image; a view's pixel ``(r, c)`` has ``points[r, c]`` the surface point
+it sees (NaN where it sees no surface, ``valid`` False there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+__all__ = ["EpisodeScene", "View", "ViewSource"]
+
+
+@dataclass
+class View:
+    """One descent image and everything derived from it, all maps (S, S) at image resolution."""
+
+    image: np.ndarray  # uint8 grey image
+    prob_safe: np.ndarray  # float32 MC mean P(safe)
+    entropy: np.ndarray  # float32 predictive entropy, nats (0..ln 2)
+    mutual_info: np.ndarray  # float32 BALD mutual information, nats
+    label: np.ndarray  # uint8 ground truth of the env's hazard mode: 1 safe, 0 unsafe, 255 none
+    points: np.ndarray  # float32 (S, S, 3) site-frame surface point per pixel, NaN = none
+    valid: np.ndarray  # bool: the pixel sees the surface
+    center_xy: np.ndarray  # float64 (2,) site-frame x, y the camera is centred on
+    level: int  # descent level, 0 = first image
+    gsd_m: float  # ground sample distance at the image centre
+    altitude_m: float  # camera height above the surface at the image centre
+    viewing_angle_deg: float
+    visibility_ratio: float  # fraction of pixels that are lit surface
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class EpisodeScene:
+    """The scene of one episode: where it is and how to score a touchdown."""
+
+    site: str
+    scene_seed: int
+    sun_incidence_deg: float
+    sun_azimuth_deg: float
+    start_xy: np.ndarray  # float64 (2,) the first aim point
+    meta: dict = field(default_factory=dict)
+
+
+class ViewSource(Protocol):
+    """Produces scenes and views; implemented by the live and the replay sources."""
+
+    def new_scene(self, rng: np.random.Generator) -> EpisodeScene:
+        """Draw the next episode's scene (site, terrain, sun, start point) from ``rng``."""
+        ...
+
+    def view(self, level: int, center_xy: np.ndarray, rng: np.random.Generator) -> View:
+        """The view at descent ``level`` centred on ``center_xy`` of the current scene.
+
+        ``rng`` seeds everything stochastic in it (render noise, MC-dropout masks).
+        """
+        ...
+
+    def safe_at(self, xy: np.ndarray) -> bool | None:
+        """ALHAT ground truth at site-frame ``xy`` of the current scene (None: off the map)."""
+        ...
+
+    def close(self) -> None:
+        """Release renderers, files and processes."""
+        ...

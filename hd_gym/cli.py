@@ -7,6 +7,14 @@ bennu-hd generate --site S --frames N --seed N --out DIR [--trajectory tag] [--w
 bennu-hd export-astrovision DATASET --out DIR    the AstroVision (COLMAP) layout
 bennu-hd distributions DIR [DIR ...] --out fig.png  GSD, depth, viewing angle, visibility
 bennu-hd train --train DIR [DIR ...] --val DIR --out runs/NAME   BICNet training
+bennu-hd evaluate --checkpoint PATH|default --data DIR --out DIR  the paper's metrics
+bennu-hd experiments --data-root DIR --runs DIR --out docs/results  experiments 1 and 2
+bennu-hd real-images --out FIG.png               BICNet on the real OSIRIS-REx images
+bennu-hd ship-checkpoint RUN/last.pt --provenance CMD   the packaged default checkpoint
+bennu-hd precompute OUT --sites S,S --scenes N --seed N  replay store for BennuHD-v0
+bennu-hd train-policy --out runs/ppo [--algo ppo] [--steps N] [--envs K] [--replay-dir DIR]
+bennu-hd benchmark --agents random,nadir,greedy,greedy-uncertainty,oracle,ppo:PATH --site S
+                   --episodes N --seed N [--json F] [--md F] [--png F] [--replay-dir DIR]
 bennu-hd demo    --out DIR                       the main job on the built-in defaults
 """
 
@@ -247,7 +255,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       batch_size=args.batch_size, lr=args.lr, optimizer=args.optimizer,
                       seed=args.seed, augment=not args.no_augment, device=args.device,
                       num_workers=args.num_workers, crop_size=args.crop_size,
-                      mc_samples=args.mc_samples)  # fmt: skip
+                      mc_samples=args.mc_samples, label_mode=args.label_mode)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -340,7 +348,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--crop-size", type=int, default=None, help="random square training crops")
     p.add_argument("--mc-samples", type=int, default=8, help="MC passes for the threshold")
+    p.add_argument(
+        "--label-mode",
+        choices=hz.MODES,
+        default=None,
+        help="train on this hazard mode's labels (default: the datasets' mode)",
+    )
     p.set_defaults(func=cmd_train)
+
+    # Later stages of the data flow add their own commands (imported lazily: no torch here).
+    from agents.cli import add_parsers as agent_parsers
+    from hd_gym.envs import precompute as replay_precompute
+    from perception.cli import add_parsers as perception_parsers
+
+    perception_parsers(sub)
+    replay_precompute.add_parser(sub)
+    agent_parsers(sub)
     return ap
 
 
@@ -349,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ValueError as exc:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError, ImportError) as exc:  # one clear line, no traceback
         print(f"bennu-hd {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,164 @@
+"""The agents' ``bennu-hd`` subcommands: ``train-policy`` and ``benchmark``.
+
+``hd_gym.cli`` calls :func:`add_parsers` on its subparsers. Both commands accept
+``--replay-dir DIR`` (the fast replay source from ``bennu-hd precompute``) and any env config
+key as ``--env KEY=VALUE`` (repeatable; VALUE a Python literal, e.g. ``--env grid_size=8``
+``--env "gsd_schedule=(0.1, 0.05)"``). Heavy imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_parsers", "cmd_benchmark", "cmd_train_policy", "env_overrides"]
+
+SITES = ("nightingale", "kingfisher", "osprey", "sandpiper")
+
+
+def _kv(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        parsed: Any = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        parsed = value
+    return key.strip(), parsed
+
+
+def _site(text: str) -> str:
+    s = text.strip().lower()
+    if s not in SITES:
+        raise argparse.ArgumentTypeError(f"unknown site {text!r}; choose one of {', '.join(SITES)}")
+    return s
+
+
+def _sites(text: str) -> tuple[str, ...]:
+    return tuple(_site(s) for s in text.split(",") if s.strip())
+
+
+def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The env config from ``--env KEY=VALUE`` pairs and ``--replay-dir``."""
+    cfg: dict[str, Any] = dict(args.env or [])
+    if getattr(args, "replay_dir", None):
+        cfg["source"] = "replay"
+        cfg["replay_dir"] = str(args.replay_dir)
+    return cfg
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--replay-dir", type=Path, default=None,
+                   help="replay store from `bennu-hd precompute` (source='replay')")  # fmt: skip
+    p.add_argument("--env", type=_kv, action="append", metavar="KEY=VALUE",
+                   help="env config override (repeatable), e.g. --env grid_size=8")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    """``bennu-hd train-policy``: train PPO / MaskablePPO, print where the models are."""
+    from agents.train import train_policy
+
+    cfg = env_overrides(args)
+    if cfg.get("source", "render") != "replay":
+        print("train-policy: no --replay-dir: the live source renders every view (slow); "
+              "precompute a store with `bennu-hd precompute`", file=sys.stderr)  # fmt: skip
+    train_kw = {**cfg, "sites": args.train_sites}
+    eval_kw = {**cfg, "sites": (args.eval_site,)}
+    res = train_policy(
+        algo=args.algo,
+        steps=args.steps,
+        envs=args.envs,
+        out=args.out,
+        seed=args.seed,
+        env_kwargs=train_kw,
+        eval_env_kwargs=eval_kw,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        checkpoint_freq=args.checkpoint_freq,
+        device=args.device,
+        progress=not args.no_progress,
+        cnn_size=args.cnn_size,
+        policy=args.policy,
+    )
+    print(json.dumps(asdict(res), indent=2))
+    return 0
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    """``bennu-hd benchmark``: run the agents on one site, print and write the reports."""
+    from agents.benchmark import (
+        markdown,
+        run_benchmark,
+        write_examples_png,
+        write_json,
+        write_markdown,
+    )
+    from agents.registry import parse_agent_list
+
+    names = parse_agent_list(args.agents)
+    res = run_benchmark(
+        names,
+        site=args.site,
+        episodes=args.episodes,
+        seed=args.seed,
+        env_kwargs=env_overrides(args),
+        examples=args.examples if args.png else 0,
+        progress=not args.no_progress,
+    )
+    if args.json:
+        write_json(res, args.json)
+    if args.md:
+        write_markdown(res, args.md)
+    if args.png:
+        write_examples_png(res, args.png)
+    print(markdown(res), end="")
+    return 0
+
+
+def add_parsers(subparsers: Any) -> None:
+    """Add ``train-policy`` and ``benchmark`` to a ``bennu-hd`` subparsers object."""
+    p = subparsers.add_parser("train-policy", help="train a PPO landing policy on BennuHD-v0",
+                              description="Train PPO (or MaskablePPO, needs sb3-contrib) on "
+                              "the training sites, evaluating on a held-out site.")  # fmt: skip
+    p.add_argument("--algo", choices=("ppo", "maskable-ppo"), default="ppo")
+    p.add_argument("--steps", type=int, default=200_000, help="total env steps")
+    p.add_argument("--envs", type=int, default=4, help="parallel env processes")
+    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--train-sites", type=_sites, default=("nightingale", "kingfisher", "osprey"),
+                   help="comma-separated training sites")  # fmt: skip
+    p.add_argument("--eval-site", type=_site, default="sandpiper", help="held-out site")
+    p.add_argument("--eval-freq", type=int, default=10_000, help="env steps between evals")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps, 0 = off")
+    p.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
+    p.add_argument("--cnn-size", type=int, default=64, help="map side fed to the CNN")
+    p.add_argument(
+        "--policy",
+        choices=("cells", "cnn"),
+        default="cells",
+        help="cells: fully convolutional cell scores; cnn: CNN + dense head",
+    )
+    _common(p)
+    p.set_defaults(func=cmd_train_policy)
+
+    p = subparsers.add_parser("benchmark", help="landing benchmark of target selectors",
+                              description="Run agents on the same scenes of one site and "
+                              "report safe-landing rates with Wilson intervals.")  # fmt: skip
+    p.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle",
+                   help="comma-separated: random, nadir, greedy, greedy-uncertainty, "
+                   "greedy-mean, oracle, ppo:PATH, maskable-ppo:PATH")  # fmt: skip
+    p.add_argument("--site", type=_site, default="sandpiper")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    p.add_argument("--md", type=Path, default=None, help="write a Markdown report")
+    p.add_argument("--png", type=Path, default=None, help="write example episodes as PNG")
+    p.add_argument("--examples", type=int, default=2, help="example episodes per agent (PNG)")
+    _common(p)
+    p.set_defaults(func=cmd_benchmark)

@@ -1,0 +1,185 @@
+"""A Stable-Baselines3 features extractor for ``BennuHD-v0``'s Dict observation.
+
+:class:`BennuFeatures` stacks the ``safety``, ``entropy`` and ``image`` maps (each
+``(1, S, S)`` uint8; SB3 scales image spaces to [0, 1] before the extractor) into a 3-channel
+input, average-pools it to at most ``cnn_size`` (64 by default; 32 is faster), runs a small
+strided CNN (3 convolutions, no NatureCNN: that needs >= 36 x 36 inputs) whose flattened output
+keeps the spatial layout the grid action needs, and concatenates an MLP embedding of the
+``state`` vector (signed ``log1p``-compressed, since altitudes and angles differ by orders of
+magnitude). :func:`policy_kwargs` returns the ``policy_kwargs`` for ``PPO("MultiInputPolicy",
+...)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+__all__ = ["BennuCellScores", "BennuFeatures", "init_cell_policy", "policy_kwargs"]
+
+MAP_KEYS = ("safety", "entropy", "image")
+
+
+class BennuFeatures(BaseFeaturesExtractor):
+    """CNN on the stacked maps + MLP on the state vector, concatenated.
+
+    ``cnn_size``: side the maps are pooled to before the CNN (a power-of-two divisor of S or
+    S itself). ``map_keys``: which maps to stack (default safety, entropy, image; those absent
+    from the space are skipped). Output size ``cnn_dim + state_dim``.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Dict,
+        *,
+        cnn_size: int = 64,
+        cnn_dim: int = 256,
+        state_dim: int = 64,
+        channels: tuple[int, int, int] = (32, 64, 64),
+        map_keys: tuple[str, ...] = MAP_KEYS,
+    ) -> None:
+        keys = tuple(k for k in map_keys if k in observation_space.spaces)
+        if not keys:
+            raise ValueError(f"observation space has none of the maps {map_keys}")
+        size = int(observation_space.spaces[keys[0]].shape[-1])
+        has_state = "state" in observation_space.spaces
+        n_state = int(observation_space.spaces["state"].shape[0]) if has_state else 0
+        super().__init__(observation_space, features_dim=cnn_dim + (state_dim if has_state else 0))
+        self.map_keys = keys
+        self.pool: nn.Module = nn.Identity()
+        if size > cnn_size:
+            if size % cnn_size:
+                raise ValueError(f"cnn_size {cnn_size} must divide the map size {size}")
+            self.pool = nn.AvgPool2d(size // cnn_size)
+            size = cnn_size
+        c1, c2, c3 = channels
+        self.cnn = nn.Sequential(
+            nn.Conv2d(len(keys), c1, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c2, c3, 3, stride=2 if size >= 32 else 1, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_flat = self.cnn(torch.zeros(1, len(keys), size, size)).shape[1]
+        self.cnn_head = nn.Sequential(nn.Linear(n_flat, cnn_dim), nn.ReLU())
+        self.state_net: nn.Module | None = None
+        if has_state:
+            self.state_net = nn.Sequential(
+                nn.Linear(n_state, state_dim), nn.ReLU(), nn.Linear(state_dim, state_dim), nn.ReLU()
+            )
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        maps = torch.cat([observations[k].float() for k in self.map_keys], dim=1)
+        feats = self.cnn_head(self.cnn(self.pool(maps)))
+        if self.state_net is None:
+            return feats
+        s = observations["state"].float()
+        s = torch.sign(s) * torch.log1p(s.abs())
+        return torch.cat([feats, self.state_net(s)], dim=1)
+
+
+class BennuCellScores(BaseFeaturesExtractor):
+    """Fully convolutional cell scores for the ``G x G`` grid action, plus value features.
+
+    A small CNN on the stacked maps and two coordinate channels (offset from the image centre,
+    so that divert costs can be learnt) is pooled to ``grid_size x grid_size`` and reduced by
+    a 1x1 conv to one score per cell: the first ``G*G`` outputs, in action order (row-major,
+    row 0 at the top). The rest are value features: the pooled trunk and an MLP of the state.
+    With an empty policy MLP and :func:`init_cell_policy` the action logits start as these
+    scores, so the policy is translation-equivariant like the greedy selector and learns far
+    faster than a flattened CNN with a dense head.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Dict,
+        *,
+        grid_size: int = 16,
+        channels: int = 32,
+        state_dim: int = 32,
+        map_keys: tuple[str, ...] = MAP_KEYS,
+    ) -> None:
+        keys = tuple(k for k in map_keys if k in observation_space.spaces)
+        if not keys:
+            raise ValueError(f"observation space has none of the maps {map_keys}")
+        size = int(observation_space.spaces[keys[0]].shape[-1])
+        if size % grid_size:
+            raise ValueError(f"grid_size {grid_size} must divide the map size {size}")
+        has_state = "state" in observation_space.spaces
+        n_state = int(observation_space.spaces["state"].shape[0]) if has_state else 0
+        g2 = grid_size * grid_size
+        super().__init__(observation_space, features_dim=g2 + channels + (state_dim * has_state))
+        self.map_keys = keys
+        self.grid_size = grid_size
+        lin = torch.linspace(-1.0, 1.0, size)
+        yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+        self.register_buffer("coords", torch.stack([xx, yy])[None], persistent=False)
+        c = channels
+        self.trunk = nn.Sequential(
+            nn.Conv2d(len(keys) + 2, c, 5, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.ReLU(),
+            nn.AdaptiveAvgPool2d(grid_size),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.ReLU(),
+        )
+        self.score = nn.Conv2d(c, 1, 1)
+        self.state_net: nn.Module | None = None
+        if has_state:
+            self.state_net = nn.Sequential(nn.Linear(n_state, state_dim), nn.ReLU())
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        maps = torch.cat([observations[k].float() for k in self.map_keys], dim=1)
+        coords = self.coords.expand(maps.shape[0], -1, -1, -1)
+        h = self.trunk(torch.cat([maps, coords], dim=1))
+        parts = [self.score(h).flatten(1), h.mean(dim=(2, 3))]
+        if self.state_net is not None:
+            s = observations["state"].float()
+            parts.append(self.state_net(torch.sign(s) * torch.log1p(s.abs())))
+        return torch.cat(parts, dim=1)
+
+
+def init_cell_policy(model: Any, gain: float = 1.0) -> None:
+    """Make a PPO model built with :class:`BennuCellScores` start from its cell scores.
+
+    Sets the action head to ``gain`` x the identity on the first ``G*G`` features (zero
+    elsewhere, zero bias); the head stays trainable.
+    """
+    net = model.policy.action_net
+    n = net.out_features
+    with torch.no_grad():
+        net.weight.zero_()
+        net.weight[:, :n] = gain * torch.eye(n)
+        net.bias.zero_()
+
+
+def policy_kwargs(
+    cnn_size: int = 64, net_arch: Any = None, *, kind: str = "cnn", grid_size: int = 16,
+    **extractor_kwargs: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """``policy_kwargs`` for SB3's ``MultiInputPolicy``.
+
+    ``kind="cells"``: :class:`BennuCellScores` with no policy MLP (call
+    :func:`init_cell_policy` on the model); ``"cnn"``: :class:`BennuFeatures`.
+    """
+    if kind == "cells":
+        return {
+            "features_extractor_class": BennuCellScores,
+            "features_extractor_kwargs": {"grid_size": grid_size, **extractor_kwargs},
+            "net_arch": net_arch if net_arch is not None else {"pi": [], "vf": [64]},
+        }
+    if kind != "cnn":
+        raise ValueError(f"unknown policy kind {kind!r}; choose 'cells' or 'cnn'")
+    return {
+        "features_extractor_class": BennuFeatures,
+        "features_extractor_kwargs": {"cnn_size": cnn_size, **extractor_kwargs},
+        "net_arch": net_arch if net_arch is not None else {"pi": [256], "vf": [256]},
+    }

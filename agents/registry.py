@@ -1,0 +1,165 @@
+"""Agents by name: ``make_agent("greedy-uncertainty", env=env)``.
+
+Names: ``random``, ``nadir``, ``greedy`` (no uncertainty screening), ``greedy-uncertainty``,
+``greedy-mean`` (mean footprint filter, screened), ``oracle``, ``ppo:PATH`` and
+``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model). Every agent has
+``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
+and ``bind(env)``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.selectors import (
+    GreedySelector,
+    NadirSelector,
+    OracleSelector,
+    RandomSelector,
+    Selector,
+    _env_call,
+)
+
+__all__ = [
+    "AGENT_NAMES",
+    "SB3Agent",
+    "make_agent",
+    "make_bennu_env",
+    "parse_agent_list",
+    "require_sb3_contrib",
+]
+
+AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean", "oracle")
+MODEL_PREFIXES = ("ppo", "maskable-ppo")
+
+
+def make_bennu_env(env_id: str = "BennuHD-v0", **kwargs: Any) -> Any:
+    """``gym.make(env_id, config=kwargs)`` with a TimeLimit that fits ``descent_steps``."""
+    import gymnasium as gym
+
+    import hd_gym  # noqa: F401 - registers the BennuHD envs
+
+    steps = int(kwargs.get("descent_steps", 3))
+    # config keys go in ``config=``: ``source`` as a keyword would name the env's ViewSource
+    return gym.make(env_id, max_episode_steps=max(steps, 1), config=dict(kwargs))
+
+
+def require_sb3_contrib() -> None:
+    """Raise a clear ImportError when sb3-contrib (MaskablePPO) is missing."""
+    if importlib.util.find_spec("sb3_contrib") is None:
+        raise ImportError(
+            "maskable-ppo needs sb3-contrib, which is not installed: pip install sb3-contrib"
+        )
+
+
+class SB3Agent:
+    """A saved SB3 model behind the selectors' interface (masks passed on to MaskablePPO)."""
+
+    def __init__(self, model: Any, *, masked: bool = False, name: str = "ppo") -> None:
+        self.model = model
+        self.masked = masked
+        self.name = name
+        self.env: Any = None
+
+    @classmethod
+    def load(cls, path: str | Path, *, masked: bool = False, device: str = "auto") -> SB3Agent:
+        """Load ``path`` (a ``.zip`` written by SB3) as PPO or MaskablePPO."""
+        if masked:
+            require_sb3_contrib()
+        p = Path(path)
+        if not p.exists() and p.with_suffix(".zip").exists():
+            p = p.with_suffix(".zip")
+        if not p.exists():
+            raise FileNotFoundError(f"no saved policy at {path}")
+        if masked:
+            from sb3_contrib import MaskablePPO
+
+            model = MaskablePPO.load(p, device=device)
+        else:
+            from stable_baselines3 import PPO
+
+            model = PPO.load(p, device=device)
+        return cls(model, masked=masked, name=f"{'maskable-ppo' if masked else 'ppo'}:{p}")
+
+    def bind(self, env: Any) -> SB3Agent:
+        self.env = env
+        return self
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start of an episode (nothing to do: PPO here is not recurrent)."""
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, Any]:
+        if self.masked:
+            if action_masks is None and self.env is not None:
+                masks = _env_call(self.env, "action_masks")
+                action_masks = np.stack(masks) if np.ndim(observation["safety"]) == 4 else masks[0]
+            return self.model.predict(
+                observation,
+                state=state,
+                episode_start=episode_start,
+                deterministic=deterministic,
+                action_masks=action_masks,
+            )
+        return self.model.predict(
+            observation, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+
+    def __repr__(self) -> str:
+        return f"SB3Agent({self.name!r})"
+
+
+def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent:
+    """The agent called ``name``, bound to ``env`` when given (see the module docstring)."""
+    key = name.strip()
+    prefix, _, path = key.partition(":")
+    prefix = prefix.lower()
+    agent: Selector | SB3Agent
+    if path and prefix in MODEL_PREFIXES:
+        agent = SB3Agent.load(path, masked=prefix == "maskable-ppo", **kw)
+    elif key.lower() == "random":
+        agent = RandomSelector(**kw)
+    elif key.lower() == "nadir":
+        agent = NadirSelector(**kw)
+    elif key.lower() == "greedy":
+        agent = GreedySelector(use_uncertainty=False, **kw)
+    elif key.lower() == "greedy-uncertainty":
+        agent = GreedySelector(use_uncertainty=True, **kw)
+    elif key.lower() == "greedy-mean":
+        agent = GreedySelector(use_uncertainty=True, footprint="mean", **kw)
+        agent.name = "greedy-mean"
+    elif key.lower() == "oracle":
+        agent = OracleSelector(**kw)
+    else:
+        raise ValueError(
+            f"unknown agent {name!r}; choose one of {', '.join(AGENT_NAMES)}, ppo:PATH, "
+            "maskable-ppo:PATH"
+        )
+    if env is not None:
+        agent.bind(env)
+    return agent
+
+
+def parse_agent_list(text: str) -> list[str]:
+    """``"random,nadir, ppo:runs/x.zip"`` -> ``["random", "nadir", "ppo:runs/x.zip"]``."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise ValueError("no agents given")
+    for n in names:
+        prefix, sep, path = n.partition(":")
+        if sep:
+            if prefix.lower() not in MODEL_PREFIXES or not path:
+                raise ValueError(f"bad agent {n!r}: use ppo:PATH or maskable-ppo:PATH")
+        elif n.lower() not in AGENT_NAMES:
+            raise ValueError(f"unknown agent {n!r}; choose from {', '.join(AGENT_NAMES)}")
+    return names

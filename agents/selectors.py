@@ -1,0 +1,514 @@
+"""Landing-target selectors for ``BennuHD-v0``: hand-written policies with SB3's interface.
+
+Every selector scores the ``G x G`` grid cells of the current view and returns the best
+allowed one as the action ``r * G + c``. They all expose Stable-Baselines3's
+``predict(observation, state=None, episode_start=None, deterministic=True)`` and accept single
+or batched (vector-env) observations, so ``stable_baselines3.common.evaluation.evaluate_policy``
+and :func:`agents.benchmark.run_benchmark` treat them exactly like trained policies.
+
+- :class:`GreedySelector`: BICNet's MC-dropout map, optionally screened by the entropy
+  threshold (entropy above it counts as unsafe), made footprint-aware by a min (erosion) or
+  mean filter of radius ``lander radius + k * nav_sigma``, minus a divert-distance penalty,
+  ties broken towards the current aim (the image centre). Works from the observation alone.
+- :class:`RandomSelector`: uniform over the allowed cells (seeded).
+- :class:`NadirSelector`: the centre cell, i.e. no divert.
+- :class:`OracleSelector`: the same scoring on the *true* safety map
+  (``env.unwrapped.ground_truth()``): the upper bound.
+
+Action masks: pass ``action_masks=`` to :meth:`Selector.predict` (one ``(G*G,)`` bool array or
+a batch of them), or :meth:`Selector.bind` the selector to an env (a gymnasium env or an SB3
+``VecEnv``) and it calls ``action_masks()`` itself. Without either, the cells the observation
+shows to be within the remaining divert budget are allowed.
+
+Scales: observation pixel size in metres = ``gsd_m * image_size / obs_size`` (``gsd_m`` from
+the observation's ``state``; ``image_size`` from the bound env's config, else the
+``image_size`` argument, else 256). The observation stores ``safety = round(255 P(safe))`` and
+``entropy = round(255 H / ln 2)``; thresholds are in nats like the checkpoint's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DEFAULT_STATE_FIELDS",
+    "LANDER_RADIUS_M",
+    "Selector",
+    "GreedySelector",
+    "batch_observations",
+    "cell_centres_px",
+    "RandomSelector",
+    "NadirSelector",
+    "OracleSelector",
+    "footprint_filter",
+    "footprint_radius_m",
+    "state_fields",
+    "state_value",
+]
+
+LANDER_RADIUS_M = 0.175  # the paper's 35 cm lander
+DEFAULT_STATE_FIELDS: tuple[str, ...] = (
+    "altitude_m",
+    "gsd_m",
+    "steps_left",
+    "divert_budget_left_m",
+    "sun_incidence_deg",
+    "viewing_angle_deg",
+    "visibility_ratio",
+    "entropy_threshold",
+)
+SCREENED_WEIGHT = 0.01  # weight of the unscreened map in the screened greedy score
+DEFAULTS = {"image_size": 256, "grid_size": 16, "nav_sigma_m": 0.3}
+
+_STATE_FIELDS: tuple[str, ...] | None = None
+
+
+def state_fields() -> tuple[str, ...]:
+    """The order of the observation's ``state`` vector (the env's ``STATE_FIELDS``)."""
+    global _STATE_FIELDS
+    if _STATE_FIELDS is None:
+        try:
+            from hd_gym.envs.bennu_hd import STATE_FIELDS
+        except ImportError:  # the env module is not importable: the documented order
+            STATE_FIELDS = DEFAULT_STATE_FIELDS
+        _STATE_FIELDS = tuple(STATE_FIELDS)
+    return _STATE_FIELDS
+
+
+def state_value(state: np.ndarray, name: str) -> np.ndarray:
+    """Field ``name`` of one ``state`` vector (a scalar array) or of a batch ``(n, F)``."""
+    return np.asarray(state, np.float64)[..., state_fields().index(name)]
+
+
+def footprint_radius_m(nav_sigma_m: float, k: float = 2.0) -> float:
+    """Radius of the area a touchdown aimed at a point may hit: lander radius + k sigma."""
+    return LANDER_RADIUS_M + k * float(nav_sigma_m)
+
+
+def _disc(radius_px: float) -> np.ndarray:
+    r = max(int(math.ceil(radius_px - 1e-9)), 0)
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    return ((yy * yy + xx * xx) <= max(radius_px, 0.0) ** 2 + 1e-9).astype(np.uint8)
+
+
+def footprint_filter(score: np.ndarray, radius_px: float, mode: str = "min") -> np.ndarray:
+    """Footprint-aware version of a per-pixel score map in [0, 1].
+
+    ``mode="min"``: erosion by a disc of ``radius_px`` (the worst pixel the lander may touch);
+    ``"mean"``: the disc's mean (the expected fraction of safe touchdown points). Outside the
+    image counts as 0 (unsafe).
+    """
+    s = np.ascontiguousarray(score, np.float32)
+    kernel = _disc(radius_px)
+    if kernel.size == 1:
+        return s.copy()
+    if mode == "min":
+        return cv2.erode(s, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+    if mode == "mean":
+        k = kernel.astype(np.float32) / float(kernel.sum())
+        return cv2.filter2D(s, -1, k, borderType=cv2.BORDER_CONSTANT)
+    raise ValueError(f"footprint must be 'min' or 'mean', got {mode!r}")
+
+
+def _sample(img: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` at fractional pixel coordinates."""
+    h, w = img.shape
+    r = np.clip(rows, 0, h - 1)
+    c = np.clip(cols, 0, w - 1)
+    r0 = np.clip(np.floor(r).astype(int), 0, h - 2) if h > 1 else np.zeros_like(r, int)
+    c0 = np.clip(np.floor(c).astype(int), 0, w - 2) if w > 1 else np.zeros_like(c, int)
+    fr = r - r0 if h > 1 else np.zeros_like(r)
+    fc = c - c0 if w > 1 else np.zeros_like(c)
+    r1 = np.minimum(r0 + 1, h - 1)
+    c1 = np.minimum(c0 + 1, w - 1)
+    top = img[r0, c0] * (1 - fc) + img[r0, c1] * fc
+    bot = img[r1, c0] * (1 - fc) + img[r1, c1] * fc
+    return top * (1 - fr) + bot * fr
+
+
+def cell_centres_px(
+    grid_size: int, size: int, image_size: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column coordinates (``(G*G,)`` each, action order ``r * G + c``) of the cell
+    centres on a map of ``size`` pixels (pixel centres at integers).
+
+    The env's cell centre is the full-resolution pixel ``r * (S // G) + (S // G) // 2`` of the
+    ``image_size`` S image; on a map of another ``size`` (the INTER_AREA-downsampled
+    observation) that pixel lies at ``(p + 0.5) * size / S - 0.5``.
+    """
+    s = int(image_size) if image_size else int(size)
+    cell = s // grid_size
+    full = np.arange(grid_size, dtype=np.float64) * cell + cell // 2
+    centre = (full + 0.5) * size / s - 0.5
+    rows, cols = np.meshgrid(centre, centre, indexing="ij")
+    return rows.ravel(), cols.ravel()
+
+
+def _unwrap(env: Any) -> Any:
+    return getattr(env, "unwrapped", env)
+
+
+def _is_vec_env(env: Any) -> bool:
+    return hasattr(env, "env_method") and hasattr(env, "num_envs")
+
+
+def _env_call(env: Any, name: str) -> list[Any]:
+    """Call ``name()`` on every sub-env of ``env`` (one-element list for a plain env)."""
+    if _is_vec_env(env):
+        return list(env.env_method(name))
+    try:
+        fn = env.get_wrapper_attr(name)
+    except AttributeError:
+        fn = getattr(_unwrap(env), name)
+    return [fn()]
+
+
+def _env_config(env: Any) -> Mapping[str, Any]:
+    """The bound env's configuration as a mapping (empty when unknown)."""
+    if env is None:
+        return {}
+    if _is_vec_env(env):
+        try:
+            cfg = env.get_attr("config", [0])[0]
+        except (AttributeError, Exception):  # noqa: BLE001 - any vec-env failure: unknown
+            return {}
+    else:
+        cfg = getattr(_unwrap(env), "config", None)
+    if cfg is None:
+        return {}
+    if isinstance(cfg, Mapping):
+        return cfg
+    if hasattr(cfg, "__dataclass_fields__"):
+        return {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
+    return vars(cfg) if hasattr(cfg, "__dict__") else {}
+
+
+class Selector:
+    """Base class: turns observations into grid-cell actions with SB3's ``predict``.
+
+    Subclasses implement :meth:`scores` (one observation -> ``(G*G,)`` float scores, higher is
+    better); :meth:`predict` masks them, breaks ties towards the image centre and returns the
+    argmax per observation.
+    """
+
+    name = "selector"
+
+    def __init__(
+        self,
+        *,
+        grid_size: int | None = None,
+        image_size: int | None = None,
+        nav_sigma_m: float | None = None,
+        k_sigma: float = 2.0,
+        divert_weight: float = 0.005,
+        env: Any = None,
+    ) -> None:
+        self._grid_size = grid_size
+        self._image_size = image_size
+        self._nav_sigma_m = nav_sigma_m
+        self.k_sigma = float(k_sigma)
+        self.divert_weight = float(divert_weight)
+        self.env: Any = None
+        if env is not None:
+            self.bind(env)
+
+    # -- configuration --------------------------------------------------------------------
+    def bind(self, env: Any) -> Selector:
+        """Use ``env`` (gymnasium env or SB3 VecEnv) for action masks and its config."""
+        self.env = env
+        return self
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start of a new episode (stateless selectors ignore it)."""
+
+    def _cfg(self, key: str) -> Any:
+        explicit = {
+            "grid_size": self._grid_size,
+            "image_size": self._image_size,
+            "nav_sigma_m": self._nav_sigma_m,
+        }[key]
+        if explicit is not None:
+            return explicit
+        value = _env_config(self.env).get(key)
+        return DEFAULTS[key] if value is None else value
+
+    @property
+    def grid_size(self) -> int:
+        if self._grid_size is None and self.env is not None:
+            space = getattr(self.env, "action_space", None)
+            n = getattr(space, "n", None)
+            if n is not None:
+                return int(round(math.sqrt(int(n))))
+        return int(self._cfg("grid_size"))
+
+    @property
+    def image_size(self) -> int:
+        return int(self._cfg("image_size"))
+
+    @property
+    def nav_sigma_m(self) -> float:
+        return float(self._cfg("nav_sigma_m"))
+
+    @property
+    def footprint_m(self) -> float:
+        """Footprint radius in metres: lander radius + k_sigma * nav_sigma."""
+        return footprint_radius_m(self.nav_sigma_m, self.k_sigma)
+
+    # -- geometry -------------------------------------------------------------------------
+    def obs_pixel_m(self, obs: Mapping[str, np.ndarray]) -> float:
+        """Metres per observation pixel of one observation."""
+        size = int(np.shape(obs["safety"])[-1])
+        gsd = float(state_value(obs["state"], "gsd_m"))
+        return gsd * self.image_size / size
+
+    def divert_m(self, obs: Mapping[str, np.ndarray], grid_size: int) -> np.ndarray:
+        """Distance (m) from the current aim (image centre) to each cell centre, ``(G*G,)``."""
+        size = int(np.shape(obs["safety"])[-1])
+        rows, cols = cell_centres_px(grid_size, size, self.image_size)
+        mid = (size - 1) / 2.0
+        return np.hypot(rows - mid, cols - mid) * self.obs_pixel_m(obs)
+
+    def observation_mask(self, obs: Mapping[str, np.ndarray], grid_size: int) -> np.ndarray:
+        """Cells within the remaining divert budget, from the observation alone."""
+        budget = float(state_value(obs["state"], "divert_budget_left_m"))
+        d = self.divert_m(obs, grid_size)
+        mask = d <= budget + 1e-6
+        mask[(grid_size // 2) * grid_size + grid_size // 2] = True  # as the env: always allowed
+        return mask
+
+    # -- scoring --------------------------------------------------------------------------
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        """Scores ``(G*G,)`` of one observation (``index``: its position in the batch)."""
+        raise NotImplementedError
+
+    def select(
+        self, obs: Mapping[str, np.ndarray], mask: np.ndarray | None = None, index: int = 0
+    ) -> int:
+        """The chosen cell for one (unbatched) observation."""
+        g = self.grid_size
+        if mask is None:
+            mask = self.observation_mask(obs, g)
+        mask = np.asarray(mask, bool).reshape(-1)
+        if mask.size != g * g:
+            raise ValueError(f"action mask has {mask.size} entries, expected {g * g}")
+        score = np.asarray(self.scores(obs, index), np.float64).reshape(-1)
+        # tie-break towards the current aim
+        score = score - 1e-9 * self.divert_m(obs, g) / max(self.obs_pixel_m(obs), 1e-12)
+        if not mask.any():  # nothing allowed: stay on the aim
+            return int(np.argmin(self.divert_m(obs, g)))
+        score = np.where(mask, score, -np.inf)
+        return int(np.argmax(score))
+
+    # -- SB3 interface --------------------------------------------------------------------
+    def _masks_from_env(self, n: int) -> list[np.ndarray] | None:
+        if self.env is None:
+            return None
+        try:
+            masks = _env_call(self.env, "action_masks")
+        except AttributeError:
+            return None
+        if len(masks) != n:
+            return None
+        return [np.asarray(m, bool) for m in masks]
+
+    def predict(
+        self,
+        observation: Mapping[str, np.ndarray],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3-style ``predict``: actions for one observation (shape ``()``) or a batch
+        (shape ``(n,)``), and the (unused) recurrent ``state``."""
+        safety = np.asarray(observation["safety"])
+        batched = safety.ndim == 4
+        n = safety.shape[0] if batched else 1
+        if episode_start is not None and batched:
+            for i in np.flatnonzero(np.asarray(episode_start, bool)):
+                self._episode_start(int(i))
+        if action_masks is not None:
+            am = np.asarray(action_masks, bool)
+            masks: list[np.ndarray | None] = list(am.reshape(n, -1))
+        else:
+            from_env = self._masks_from_env(n)
+            masks = list(from_env) if from_env is not None else [None] * n
+        actions = np.empty(n, np.int64)
+        for i in range(n):
+            obs_i = (
+                {k: np.asarray(v)[i] for k, v in observation.items()} if batched else observation
+            )
+            actions[i] = self.select(obs_i, masks[i], index=i)
+        return (actions if batched else actions.reshape(())), state
+
+    def _episode_start(self, index: int) -> None:
+        """Hook: sub-env ``index`` starts a new episode."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+def _decode_prob(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(obs["safety"], np.float32).reshape(np.shape(obs["safety"])[-2:]) / 255.0
+
+
+def _decode_entropy_nats(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    e = np.asarray(obs["entropy"], np.float32).reshape(np.shape(obs["entropy"])[-2:])
+    return e / 255.0 * math.log(2.0)
+
+
+class GreedySelector(Selector):
+    """The best cell of BICNet's footprint-filtered (and optionally screened) safety map.
+
+    Score of a cell: the footprint filter (``"min"`` erosion or ``"mean"``) of P(safe) at its
+    centre (``min`` adds 0.1 x the mean, so cells whose worst pixel ties are ranked by their
+    average) minus ``divert_weight`` per metre of divert. With ``use_uncertainty`` pixels whose
+    predictive entropy exceeds the threshold (``threshold`` in nats; default the observation's
+    ``entropy_threshold``, else the bound env's) count as unsafe (P = 0); 0.01 x the unscreened
+    score is added so that a view screened everywhere is still ranked by P(safe).
+    """
+
+    def __init__(
+        self,
+        use_uncertainty: bool = True,
+        footprint: str = "min",
+        divert_weight: float = 0.005,
+        threshold: float | None = None,
+        *,
+        k_sigma: float = 2.0,
+        **kw: Any,
+    ) -> None:
+        if footprint not in ("min", "mean"):
+            raise ValueError(f"footprint must be 'min' or 'mean', got {footprint!r}")
+        super().__init__(divert_weight=divert_weight, k_sigma=k_sigma, **kw)
+        self.use_uncertainty = bool(use_uncertainty)
+        self.footprint = footprint
+        self.threshold = threshold
+        self.name = "greedy-uncertainty" if use_uncertainty else "greedy"
+
+    def entropy_threshold(self, obs: Mapping[str, np.ndarray]) -> float:
+        """The screening threshold (nats) for one observation."""
+        if self.threshold is not None:
+            return float(self.threshold)
+        if "entropy_threshold" in state_fields():
+            t = float(state_value(obs["state"], "entropy_threshold"))
+            if math.isfinite(t) and t > 0:
+                return t
+        if self.env is not None and not _is_vec_env(self.env):
+            t = getattr(_unwrap(self.env), "entropy_threshold", None)
+            if t is not None:
+                return float(t)
+        return math.log(2.0)  # nothing to screen with: screen nothing
+
+    def safety_map(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Per-pixel P(safe) at observation resolution, screened when ``use_uncertainty``."""
+        p = _decode_prob(obs)
+        if self.use_uncertainty:
+            p = np.where(_decode_entropy_nats(obs) > self.entropy_threshold(obs), 0.0, p)
+        return p.astype(np.float32)
+
+    def _footprint_score(self, p: np.ndarray, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        radius_px = self.footprint_m / max(self.obs_pixel_m(obs), 1e-9)
+        rows, cols = cell_centres_px(self.grid_size, p.shape[0], self.image_size)
+        mean = _sample(footprint_filter(p, radius_px, "mean"), rows, cols)
+        if self.footprint == "min":
+            return _sample(footprint_filter(p, radius_px, "min"), rows, cols) + 0.1 * mean
+        return mean
+
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        score = self._footprint_score(self.safety_map(obs), obs)
+        if self.use_uncertainty:
+            # where everything is screened, rank by the unscreened map (a small weight keeps
+            # any certain safe cell ahead of every uncertain one)
+            score = score + SCREENED_WEIGHT * self._footprint_score(_decode_prob(obs), obs)
+        return score - self.divert_weight * self.divert_m(obs, self.grid_size)
+
+    def __repr__(self) -> str:
+        return (
+            f"GreedySelector(use_uncertainty={self.use_uncertainty}, "
+            f"footprint={self.footprint!r}, divert_weight={self.divert_weight})"
+        )
+
+
+class RandomSelector(Selector):
+    """Uniformly random among the allowed cells (seeded)."""
+
+    name = "random"
+
+    def __init__(self, seed: int | None = 0, **kw: Any) -> None:
+        super().__init__(**kw)
+        self._seed = seed
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        g = self.grid_size
+        return self.rng.random(g * g)
+
+
+class NadirSelector(Selector):
+    """The cell under the current aim (no divert): cell ``(G // 2, G // 2)`` when allowed."""
+
+    name = "nadir"
+
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        g = self.grid_size
+        score = np.zeros(g * g)
+        score[(g // 2) * g + g // 2] = 1.0
+        return score - 1e-3 * self.divert_m(obs, g)
+
+
+class OracleSelector(Selector):
+    """The upper bound: the best allowed cell of the *true* safety map.
+
+    Reads ``ground_truth()`` of the bound env (uint8 1 safe / 0 unsafe / 255 none at image
+    resolution), filters ``label == 1`` by the same footprint as :class:`GreedySelector` (in
+    image pixels: ``footprint_m / gsd_m``) and scores cells like it. Must be bound to an env.
+    """
+
+    name = "oracle"
+
+    def __init__(self, footprint: str = "min", divert_weight: float = 0.005, **kw: Any) -> None:
+        if footprint not in ("min", "mean"):
+            raise ValueError(f"footprint must be 'min' or 'mean', got {footprint!r}")
+        super().__init__(divert_weight=divert_weight, **kw)
+        self.footprint = footprint
+        self._truth: list[np.ndarray] | None = None
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True,
+                action_masks=None):  # fmt: skip
+        if self.env is None:
+            raise RuntimeError("OracleSelector needs an env: make_agent('oracle', env=env)")
+        self._truth = [np.asarray(t) for t in _env_call(self.env, "ground_truth")]
+        try:
+            return super().predict(observation, state, episode_start, deterministic, action_masks)
+        finally:
+            self._truth = None
+
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        assert self._truth is not None
+        label = self._truth[index]
+        safe = (label == 1).astype(np.float32)
+        g = self.grid_size
+        gsd = float(state_value(obs["state"], "gsd_m"))
+        radius_px = self.footprint_m / max(gsd, 1e-9)
+        rows, cols = cell_centres_px(g, safe.shape[0], safe.shape[0])
+        mean = _sample(footprint_filter(safe, radius_px, "mean"), rows, cols)
+        if self.footprint == "min":
+            score = _sample(footprint_filter(safe, radius_px, "min"), rows, cols) + 0.1 * mean
+        else:
+            score = mean
+        return score - self.divert_weight * self.divert_m(obs, g)
+
+
+def batch_observations(observations: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Stack single observations into one batched observation dict."""
+    return {k: np.stack([np.asarray(o[k]) for o in observations]) for k in observations[0]}

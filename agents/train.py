@@ -1,0 +1,270 @@
+"""Train a Stable-Baselines3 policy on ``BennuHD-v0``: :func:`train_policy`.
+
+PPO (``algo="ppo"``) or, when sb3-contrib is installed, MaskablePPO (``"maskable-ppo"``, the
+env's ``action_masks()`` through sb3-contrib's ``ActionMasker``) with ``MultiInputPolicy`` and
+:class:`agents.policy.BennuFeatures`. Training envs draw the training sites (Nightingale,
+Kingfisher, Osprey by default) in ``envs`` worker processes (``SubprocVecEnv``;
+``DummyVecEnv`` when ``envs == 1``); an ``EvalCallback`` scores the deterministic policy on the
+held-out site (Sandpiper) and keeps ``best_model.zip``. Use the replay source
+(``env_kwargs={"source": "replay", "replay_dir": DIR}``, from ``bennu-hd precompute``): the
+live source renders and runs BICNet for every view.
+
+The run directory ``out`` gets ``final_model.zip``, ``best_model.zip`` (when an evaluation
+ran), ``checkpoints/``, ``eval/evaluations.npz``, ``train_config.json`` and, only when
+tensorboard is installed, ``tb/``. GPU when present (``device="auto"``).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.registry import require_sb3_contrib
+
+__all__ = ["ALGOS", "EVAL_SITE", "TRAIN_SITES", "TrainResult", "make_vec_env", "train_policy"]
+
+ALGOS = ("ppo", "maskable-ppo")
+TRAIN_SITES = ("nightingale", "kingfisher", "osprey")
+EVAL_SITE = "sandpiper"
+PPO_DEFAULTS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "n_steps": 128,
+    "batch_size": 256,
+    "n_epochs": 4,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.01,
+}
+
+
+@dataclass
+class TrainResult:
+    """Where a training run left its models, and how it went."""
+
+    out: str
+    final_model: str
+    best_model: str | None
+    algo: str
+    steps: int
+    seconds: float
+    device: str
+
+
+def _action_masks(env: Any) -> np.ndarray:
+    return np.asarray(env.unwrapped.action_masks(), bool)
+
+
+def _make_env(env_id: str, kwargs: dict[str, Any], masked: bool, make_env: Any) -> Any:
+    """One monitored (and, for MaskablePPO, mask-exposing) env; top level for pickling."""
+    from stable_baselines3.common.monitor import Monitor
+
+    if make_env is None:
+        from agents.registry import make_bennu_env
+
+        env = make_bennu_env(env_id, **kwargs)
+    else:
+        env = make_env(**kwargs)
+    env = Monitor(env)
+    if masked:
+        from sb3_contrib.common.wrappers import ActionMasker
+
+        env = ActionMasker(env, _action_masks)
+    return env
+
+
+def make_vec_env(
+    n: int,
+    env_kwargs: Mapping[str, Any],
+    *,
+    seed: int = 0,
+    masked: bool = False,
+    env_id: str = "BennuHD-v0",
+    make_env: Callable[..., Any] | None = None,
+    subprocess: bool | None = None,
+) -> Any:
+    """``n`` envs as an SB3 VecEnv (subprocesses when ``n > 1`` unless ``subprocess=False``)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fn = functools.partial(_make_env, env_id, dict(env_kwargs), masked, make_env)
+    use_sub = (n > 1) if subprocess is None else subprocess
+    venv = SubprocVecEnv([fn] * n) if use_sub else DummyVecEnv([fn] * n)
+    venv.seed(seed)
+    return venv
+
+
+class _Progress:
+    """A tqdm progress bar as an SB3 callback (SB3's own bar needs ``rich``)."""
+
+    @staticmethod
+    def make(total: int) -> Any:
+        from stable_baselines3.common.callbacks import BaseCallback
+        from tqdm import tqdm
+
+        class TqdmCallback(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.bar = tqdm(total=total, desc="train", unit="step")
+
+            def _on_step(self) -> bool:
+                self.bar.n = min(self.num_timesteps, total)
+                self.bar.refresh()
+                return True
+
+            def _on_training_end(self) -> None:
+                self.bar.close()
+
+        return TqdmCallback()
+
+
+def _grid_size(venv: Any) -> int:
+    """G of a vector env of ``BennuHD-v0`` (its Discrete(G*G) action space)."""
+    n = int(getattr(venv.action_space, "n", 0))
+    g = int(round(math.sqrt(n)))
+    return g if g * g == n and g > 0 else 16
+
+
+def train_policy(
+    algo: str = "ppo",
+    steps: int = 200_000,
+    envs: int = 4,
+    out: str | Path = "runs/ppo",
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+    eval_env_kwargs: Mapping[str, Any] | None = None,
+    *,
+    train_sites: Sequence[str] = TRAIN_SITES,
+    eval_site: str = EVAL_SITE,
+    eval_freq: int = 10_000,
+    eval_episodes: int = 50,
+    checkpoint_freq: int = 50_000,
+    device: str = "auto",
+    progress: bool = True,
+    cnn_size: int = 64,
+    policy: str = "cells",
+    algo_kwargs: Mapping[str, Any] | None = None,
+    env_id: str = "BennuHD-v0",
+    make_env: Callable[..., Any] | None = None,
+    verbose: int = 0,
+) -> TrainResult:
+    """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
+
+    ``env_kwargs`` configure the training envs (``sites`` defaults to ``train_sites``);
+    ``eval_env_kwargs`` the evaluation env (defaults to ``env_kwargs`` with
+    ``sites=(eval_site,)``). ``eval_freq`` / ``checkpoint_freq`` count total env steps (0
+    disables). ``policy``: ``"cells"`` (fully convolutional cell scores,
+    :class:`agents.policy.BennuCellScores`) or ``"cnn"`` (:class:`agents.policy.BennuFeatures`
+    with a dense head). ``algo_kwargs`` override :data:`PPO_DEFAULTS`; ``n_steps`` and
+    ``batch_size`` are clamped so a short run does not collect far more than ``steps``.
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
+    if steps < 1 or envs < 1:
+        raise ValueError(f"steps and envs must be >= 1, got steps={steps}, envs={envs}")
+    masked = algo == "maskable-ppo"
+    if masked:
+        require_sb3_contrib()
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from agents.policy import init_cell_policy, policy_kwargs
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_kw = dict(env_kwargs or {})
+    train_kw.setdefault("sites", tuple(train_sites))
+    eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
+        **train_kw, "sites": (eval_site,)}  # fmt: skip
+
+    hp = {**PPO_DEFAULTS, **dict(algo_kwargs or {})}
+    hp["n_steps"] = int(max(8, min(int(hp["n_steps"]), math.ceil(steps / envs))))
+    hp["batch_size"] = int(max(8, min(int(hp["batch_size"]), hp["n_steps"] * envs)))
+    tb = str(out / "tb") if importlib.util.find_spec("tensorboard") is not None else None
+
+    venv = make_vec_env(envs, train_kw, seed=seed, masked=masked, env_id=env_id,
+                        make_env=make_env)  # fmt: skip
+    eval_env = None
+    try:
+        if masked:
+            from sb3_contrib import MaskablePPO as Algo
+            from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval
+        else:
+            from stable_baselines3 import PPO as Algo
+            from stable_baselines3.common.callbacks import EvalCallback as Eval
+        model = Algo(
+            "MultiInputPolicy",
+            venv,
+            policy_kwargs=policy_kwargs(
+                cnn_size=cnn_size, kind=policy, grid_size=_grid_size(venv)
+            ),  # fmt: skip
+            seed=seed,
+            device=device,
+            tensorboard_log=tb,
+            verbose=verbose,
+            **hp,
+        )
+        if policy == "cells":
+            init_cell_policy(model)
+        callbacks: list[Any] = []
+        if checkpoint_freq > 0:
+            callbacks.append(CheckpointCallback(
+                save_freq=max(checkpoint_freq // envs, 1),
+                save_path=str(out / "checkpoints"),
+                name_prefix=algo,
+            ))  # fmt: skip
+        if eval_freq > 0 and eval_episodes > 0:
+            eval_env = make_vec_env(1, eval_kw, seed=seed + 10_000, masked=masked,
+                                    env_id=env_id, make_env=make_env)  # fmt: skip
+            callbacks.append(Eval(
+                eval_env,
+                n_eval_episodes=eval_episodes,
+                eval_freq=max(eval_freq // envs, 1),
+                best_model_save_path=str(out),
+                log_path=str(out / "eval"),
+                deterministic=True,
+                verbose=verbose,
+            ))  # fmt: skip
+        if progress:
+            callbacks.append(_Progress.make(steps))
+        config = {
+            "algo": algo,
+            "steps": steps,
+            "envs": envs,
+            "seed": seed,
+            "env_kwargs": train_kw,
+            "eval_env_kwargs": eval_kw,
+            "hyperparameters": hp,
+            "cnn_size": cnn_size,
+            "policy": policy,
+            "device": str(model.device),
+            "tensorboard": tb is not None,
+        }
+        (out / "train_config.json").write_text(json.dumps(config, indent=2, default=str) + "\n")
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=steps, callback=CallbackList(callbacks), tb_log_name=algo)
+        seconds = time.perf_counter() - t0
+        final = out / "final_model.zip"
+        model.save(final)
+    finally:
+        venv.close()
+        if eval_env is not None:
+            eval_env.close()
+    best = out / "best_model.zip"
+    result = TrainResult(
+        out=str(out),
+        final_model=str(final),
+        best_model=str(best) if best.exists() else None,
+        algo=algo,
+        steps=steps,
+        seconds=seconds,
+        device=str(model.device),
+    )
+    (out / "train_result.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
+    return result

@@ -1,0 +1,64 @@
+"""Train a PPO landing policy on BennuHD-v0 and score it against the greedy selector.
+
+    bennu-hd precompute runs/replay --scenes 64          # the fast replay store, once
+    python examples/train_ppo.py --replay-dir runs/replay --steps 200000 --envs 4 --out runs/ppo
+    python examples/train_ppo.py --quick --out /tmp/ppo   # a few steps on a tiny live env
+
+Trains on Nightingale, Kingfisher and Osprey, evaluates on the held-out Sandpiper every
+``--eval-freq`` steps (``best_model.zip``), then benchmarks the final policy against the
+greedy selector on Sandpiper scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from agents.benchmark import markdown, run_benchmark
+from agents.train import train_policy
+
+TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
+            mc_samples=2, descent_steps=2)  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("runs/ppo"))
+    ap.add_argument("--replay-dir", type=Path, default=None)
+    ap.add_argument("--algo", default="ppo", choices=("ppo", "maskable-ppo"))
+    ap.add_argument("--steps", type=int, default=200_000)
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--eval-freq", type=int, default=10_000)
+    ap.add_argument("--benchmark-episodes", type=int, default=50)
+    ap.add_argument("--quick", action="store_true", help="tiny live env, 16 steps (for tests)")
+    args = ap.parse_args()
+
+    env_kwargs: dict = {}
+    if args.replay_dir is not None:
+        env_kwargs.update(source="replay", replay_dir=str(args.replay_dir))
+    extra: dict = {}
+    if args.quick:
+        env_kwargs.update(TINY)
+        args.steps, args.envs, args.eval_freq, args.eval_episodes = 16, 1, 8, 1
+        args.benchmark_episodes = 1
+        extra = dict(cnn_size=16, checkpoint_freq=8, device="cpu",
+                     algo_kwargs={"n_steps": 8, "batch_size": 8, "n_epochs": 1})  # fmt: skip
+    res = train_policy(args.algo, steps=args.steps, envs=args.envs, out=args.out, seed=args.seed,
+                       env_kwargs=env_kwargs, eval_freq=args.eval_freq,
+                       eval_episodes=args.eval_episodes,
+                       **{"device": args.device, **extra})  # fmt: skip
+    print(
+        f"trained {res.algo} for {res.steps} steps in {res.seconds:.1f} s on {res.device}: "
+        f"{res.final_model} (best: {res.best_model})"
+    )
+    bench = run_benchmark([f"{args.algo}:{res.final_model}", "greedy-uncertainty"],
+                          site="sandpiper", episodes=args.benchmark_episodes, seed=10_000,
+                          env_kwargs=env_kwargs, examples=0)  # fmt: skip
+    print(markdown(bench), end="")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,536 @@
+"""Tests of the agents package: selectors, the SB3 interface, training and the benchmark.
+
+Selectors are tested on hand-made observations; training and most benchmark mechanics on a
+small fake env with the real env's spaces and info keys (fast); one test runs the benchmark
+on a tiny real ``BennuHD-v0`` (live source).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from agents import (
+    GreedySelector,
+    NadirSelector,
+    OracleSelector,
+    RandomSelector,
+    make_agent,
+    parse_agent_list,
+)
+from agents.benchmark import (
+    run_benchmark,
+    summarize,
+    wilson_interval,
+    write_examples_png,
+    write_json,
+    write_markdown,
+)
+from agents.selectors import (
+    batch_observations,
+    cell_centres_px,
+    footprint_filter,
+    state_fields,
+)
+
+TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
+            mc_samples=2, descent_steps=2)  # fmt: skip
+G, S, IMG = 8, 32, 64
+
+
+def make_obs(
+    safety: np.ndarray,
+    entropy: np.ndarray | None = None,
+    *,
+    gsd_m: float = 0.05,
+    budget_m: float = 10.0,
+    threshold: float = 0.3,
+) -> dict[str, np.ndarray]:
+    """An observation dict in the env's layout from float P(safe) and entropy (nats) maps."""
+    values = {
+        "altitude_m": 10.0,
+        "gsd_m": gsd_m,
+        "steps_left": 1.0,
+        "divert_budget_left_m": budget_m,
+        "sun_incidence_deg": 45.0,
+        "viewing_angle_deg": 0.0,
+        "visibility_ratio": 1.0,
+        "entropy_threshold": threshold,
+    }
+    if entropy is None:
+        entropy = np.zeros_like(safety)
+    return {
+        "image": np.full((1, *safety.shape), 128, np.uint8),
+        "safety": np.rint(255 * np.clip(safety, 0, 1)).astype(np.uint8)[None],
+        "entropy": np.rint(255 * np.clip(entropy / math.log(2), 0, 1)).astype(np.uint8)[None],
+        "state": np.array([values[f] for f in state_fields()], np.float32),
+    }
+
+
+def cell_rc(action: Any) -> tuple[int, int]:
+    return divmod(int(action), G)
+
+
+def obs_cell_slice(r: int, c: int) -> tuple[slice, slice]:
+    k = S // G
+    return slice(r * k, (r + 1) * k), slice(c * k, (c + 1) * k)
+
+
+def greedy(**kw: Any) -> GreedySelector:
+    kw.setdefault("grid_size", G)
+    kw.setdefault("image_size", IMG)
+    return GreedySelector(**kw)
+
+
+# ----------------------------------------------------------------------------- Wilson
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "lo", "hi"),
+    [
+        (0, 10, 0.0, 0.2775),
+        (5, 10, 0.2366, 0.7634),
+        (10, 10, 0.7225, 1.0),
+        (1, 20, 0.0089, 0.2361),
+        (50, 100, 0.4038, 0.5962),
+    ],
+)
+def test_wilson_interval_known_values(k: int, n: int, lo: float, hi: float) -> None:
+    got = wilson_interval(k, n)
+    assert got == pytest.approx((lo, hi), abs=1e-4)
+
+
+def test_wilson_interval_edge_cases() -> None:
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+    lo, hi = wilson_interval(7, 30)
+    assert lo < 7 / 30 < hi
+
+
+# -------------------------------------------------------------------------- selectors
+
+
+def test_cell_centres_match_the_env_convention() -> None:
+    rows, cols = cell_centres_px(G, IMG, IMG)
+    k = IMG // G
+    assert rows[0] == cols[0] == k // 2
+    assert rows[G * G - 1] == (G - 1) * k + k // 2
+    r_obs, _ = cell_centres_px(G, S, IMG)
+    assert r_obs[0] == pytest.approx((k // 2 + 0.5) * S / IMG - 0.5)
+
+
+def test_greedy_picks_the_safe_region() -> None:
+    p = np.zeros((S, S), np.float32)
+    p[20:32, 0:12] = 1.0  # bottom-left block, three cells wide
+    a, _ = greedy(k_sigma=0.0).predict(make_obs(p))
+    r, c = cell_rc(a)
+    assert p[obs_cell_slice(r, c)].min() == 1.0
+
+
+def test_screening_changes_the_pick_when_entropy_is_high() -> None:
+    p = np.zeros((S, S), np.float32)
+    h = np.zeros((S, S), np.float32)
+    p[0:12, 0:12] = 1.0  # confident-looking but uncertain
+    h[0:12, 0:12] = 0.69
+    p[20:32, 20:32] = 0.8  # less safe but certain
+    obs = make_obs(p, h, threshold=0.3)
+    plain, _ = greedy(use_uncertainty=False, k_sigma=0.0).predict(obs)
+    screened, _ = greedy(use_uncertainty=True, k_sigma=0.0).predict(obs)
+    assert cell_rc(plain)[0] < 3 and cell_rc(plain)[1] < 3
+    assert cell_rc(screened)[0] >= 5 and cell_rc(screened)[1] >= 5
+    # the threshold comes from the observation unless given: a lax one screens nothing
+    lax, _ = greedy(use_uncertainty=True, k_sigma=0.0, threshold=0.693).predict(obs)
+    assert lax == plain
+
+
+def test_footprint_erosion_avoids_a_thin_safe_strip() -> None:
+    p = np.full((S, S), 0.0, np.float32)
+    p[:, 0:16] = 0.7  # wide, moderately safe left half
+    p[8:12, 16:] = 1.0  # a 0.4 m, perfectly safe strip through the cell centres of row 2
+    obs = make_obs(p, gsd_m=0.05)  # 0.1 m per observation pixel
+    no_footprint = greedy(nav_sigma_m=0.0, k_sigma=0.0, divert_weight=0.0)  # radius 0.175 m
+    wide = greedy(nav_sigma_m=0.3, k_sigma=2.0, divert_weight=0.0)  # radius 0.775 m
+    a0, _ = no_footprint.predict(obs)
+    a1, _ = wide.predict(obs)
+    assert cell_rc(a0)[0] == 2 and cell_rc(a0)[1] >= 4  # on the strip
+    assert cell_rc(a1)[1] < 4  # in the wide region
+    rows, cols = obs_cell_slice(*cell_rc(a1))
+    assert p[rows, cols].min() == pytest.approx(0.7)
+
+
+def test_footprint_filter_modes() -> None:
+    img = np.ones((21, 21), np.float32)
+    img[10, 10] = 0.0
+    eroded = footprint_filter(img, 2.0, "min")
+    assert eroded[10, 12] == 0.0 and eroded[10, 13] == 1.0
+    assert eroded[0, 10] == 0.0  # outside the image counts as unsafe
+    mean = footprint_filter(img, 2.0, "mean")
+    assert 0.9 < mean[10, 10] < 1.0 and mean[10, 15] == pytest.approx(1.0)
+    np.testing.assert_array_equal(footprint_filter(img, 0.4, "min"), img)
+    with pytest.raises(ValueError):
+        footprint_filter(img, 1.0, "max")
+
+
+def test_divert_penalty_and_tie_break_prefer_the_aim() -> None:
+    obs = make_obs(np.ones((S, S), np.float32))
+    sel = greedy(k_sigma=0.0)
+    a, _ = sel.predict(obs)
+    assert int(a) == int(np.argmin(sel.divert_m(obs, G)))  # all equally safe: the nearest cell
+
+
+@pytest.mark.parametrize("name", ["greedy", "greedy-uncertainty", "random", "nadir"])
+def test_masks_are_respected(name: str) -> None:
+    p = np.zeros((S, S), np.float32)
+    p[0:8, 0:8] = 1.0
+    obs = make_obs(p)
+    mask = np.zeros(G * G, bool)
+    allowed = [G * G - 1, G * G - 2, 3 * G + 7]
+    mask[allowed] = True
+    agent = make_agent(name, grid_size=G, image_size=IMG)
+    for _ in range(5):
+        a, _ = agent.predict(obs, action_masks=mask)
+        assert int(a) in allowed
+
+
+def test_observation_mask_uses_the_divert_budget() -> None:
+    obs = make_obs(np.ones((S, S), np.float32), budget_m=0.5)
+    sel = greedy()
+    mask = sel.observation_mask(obs, G)
+    d = sel.divert_m(obs, G)
+    assert mask[(G // 2) * G + G // 2]
+    assert not mask[d > 0.5 + 1e-6].any() and mask.sum() >= 1
+    a, _ = sel.predict(obs)
+    assert mask[int(a)]
+
+
+def test_random_is_seeded_and_uniform_over_allowed() -> None:
+    obs = make_obs(np.zeros((S, S), np.float32))
+    a = [int(RandomSelector(seed=3, grid_size=G, image_size=IMG).predict(obs)[0])
+         for _ in range(2)]  # fmt: skip
+    assert a[0] == a[1]
+    sel = RandomSelector(seed=0, grid_size=G, image_size=IMG)
+    picks = {int(sel.predict(obs)[0]) for _ in range(200)}
+    assert len(picks) > 20
+
+
+def test_nadir_picks_the_centre_cell() -> None:
+    p = np.zeros((S, S), np.float32)
+    p[0:8, 0:8] = 1.0
+    a, _ = NadirSelector(grid_size=G, image_size=IMG).predict(make_obs(p))
+    assert int(a) == (G // 2) * G + G // 2
+
+
+# ------------------------------------------------------------------------ a fake env
+
+
+class FakeBennuEnv(gym.Env):
+    """The real env's spaces, info keys and accessors over random blob scenes (fast)."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, sites: tuple[str, ...] = ("sandpiper",), render_mode: str | None = None,
+                 descent_steps: int = 2, **_: Any) -> None:  # fmt: skip
+        self.config = {"grid_size": G, "image_size": IMG, "obs_size": S, "nav_sigma_m": 0.1,
+                       "descent_steps": descent_steps}  # fmt: skip
+        self.render_mode = render_mode
+        self.sites = sites
+        self.entropy_threshold = 0.3
+        box = spaces.Box(0, 255, (1, S, S), np.uint8)
+        n = len(state_fields())
+        self.observation_space = spaces.Dict({
+            "image": box, "safety": box, "entropy": box,
+            "state": spaces.Box(0.0, 1e4, (n,), np.float32),
+        })  # fmt: skip
+        self.action_space = spaces.Discrete(G * G)
+        self.descent_steps = descent_steps
+        k = IMG // G
+        c = np.arange(G) * k + k // 2
+        rr, cc = np.meshgrid(c, c, indexing="ij")
+        self._centers = np.stack([rr.ravel(), cc.ravel()], 1)
+
+    def _new_view(self) -> None:
+        rng = self.np_random
+        label = np.zeros((IMG, IMG), np.uint8)
+        for _ in range(3):
+            r, c = rng.integers(8, IMG - 8, 2)
+            label[max(r - 10, 0) : r + 10, max(c - 10, 0) : c + 10] = 1
+        self.label = label
+        noise = rng.normal(0.0, 0.15, label.shape)
+        self.prob = np.clip(label * 0.8 + 0.1 + noise, 0, 1).astype(np.float32)
+        p = np.clip(self.prob, 1e-6, 1 - 1e-6)
+        self.ent = (-(p * np.log(p) + (1 - p) * np.log(1 - p))).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.scene_seed = int(self.np_random.integers(0, 2**31))
+        self.level, self.budget, self.done = 0, 10.0, False
+        self._new_view()
+        return self._obs(), {"site": self.sites[0], "scene_seed": self.scene_seed}
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        import cv2
+
+        def down(a: np.ndarray) -> np.ndarray:
+            return cv2.resize(a, (S, S), interpolation=cv2.INTER_AREA)
+
+        values = {"altitude_m": 10.0, "gsd_m": 0.05, "steps_left": self.descent_steps - self.level,
+                  "divert_budget_left_m": self.budget, "sun_incidence_deg": 45.0,
+                  "viewing_angle_deg": 0.0, "visibility_ratio": 0.9 + 0.01 * self.level,
+                  "entropy_threshold": self.entropy_threshold}  # fmt: skip
+        return {
+            "image": down((self.label * 200).astype(np.uint8))[None],
+            "safety": np.rint(255 * down(self.prob)).astype(np.uint8)[None],
+            "entropy": np.rint(255 * down(self.ent) / math.log(2)).astype(np.uint8)[None],
+            "state": np.array([values[f] for f in state_fields()], np.float32),
+        }
+
+    def action_masks(self) -> np.ndarray:
+        m = np.ones(G * G, bool)
+        m[:G] = False  # the top row is never allowed
+        return m
+
+    def ground_truth(self) -> np.ndarray:
+        return self.label.copy()
+
+    def cell_centers(self) -> np.ndarray:
+        return self._centers.copy()
+
+    def step(self, action: Any):
+        a = int(action)
+        r, c = self._centers[a]
+        divert = 0.05 * float(np.hypot(r - (IMG - 1) / 2, c - (IMG - 1) / 2))
+        self.budget -= divert
+        reward = -0.01 * divert - 0.01
+        info: dict[str, Any] = {"site": self.sites[0], "scene_seed": self.scene_seed,
+                                "divert_m": divert, "target_cell": a}  # fmt: skip
+        if self.level == self.descent_steps - 1:
+            truly = bool(self.label[r, c] == 1) and a >= G
+            called = bool(self.prob[r, c] > 0.5 and self.ent[r, c] <= self.entropy_threshold)
+            reward += 1.0 if truly else -1.0
+            info.update(
+                touchdown_xy=np.array([float(c), float(r)]),
+                truly_safe=truly,
+                called_safe=called,
+                false_safe=called and not truly,
+                landed_safe=truly,
+            )
+            self.done = True
+            return self._obs(), reward, True, False, info
+        self.level += 1
+        self._new_view()
+        return self._obs(), reward, False, False, info
+
+    def render(self) -> np.ndarray:
+        return np.repeat((self.label * 255)[..., None], 3, axis=2).astype(np.uint8)
+
+
+def test_oracle_picks_a_truly_safe_cell() -> None:
+    env = FakeBennuEnv()
+    oracle = OracleSelector(env=env)
+    assert oracle.grid_size == G and oracle.image_size == IMG
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        a, _ = oracle.predict(obs)
+        r, c = env.cell_centers()[int(a)]
+        assert env.ground_truth()[r, c] == 1
+        assert env.action_masks()[int(a)]  # read from the bound env
+
+
+def test_oracle_needs_an_env() -> None:
+    obs = make_obs(np.ones((S, S), np.float32))
+    with pytest.raises(RuntimeError, match="needs an env"):
+        OracleSelector(grid_size=G).predict(obs)
+
+
+@pytest.mark.parametrize("name", ["greedy", "greedy-uncertainty", "greedy-mean", "random",
+                                  "nadir"])  # fmt: skip
+def test_predict_accepts_batched_observations(name: str) -> None:
+    env = FakeBennuEnv()
+    singles = [env.reset(seed=s)[0] for s in range(3)]
+    batch = batch_observations(singles)
+    agent = make_agent(name, grid_size=G, image_size=IMG, **({"seed": 1} if name == "random"
+                                                           else {}))  # fmt: skip
+    actions, state = agent.predict(batch, episode_start=np.ones(3, bool))
+    assert actions.shape == (3,) and state is None
+    if name != "random":
+        for i, o in enumerate(singles):
+            a, _ = agent.predict(o)
+            assert a.shape == () and int(a) == int(actions[i])
+
+
+def test_selectors_run_under_sb3_evaluate_policy_on_a_vec_env() -> None:
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([FakeBennuEnv, FakeBennuEnv])
+    venv.seed(0)
+    oracle = OracleSelector(env=venv)
+    mean_oracle, _ = evaluate_policy(oracle, venv, n_eval_episodes=6)
+    rand = RandomSelector(seed=0, env=venv)
+    mean_random, _ = evaluate_policy(rand, venv, n_eval_episodes=6)
+    assert mean_oracle > 0.9 > mean_random
+    venv.close()
+
+
+def test_make_agent_registry() -> None:
+    assert isinstance(make_agent("greedy"), GreedySelector)
+    assert not make_agent("greedy").use_uncertainty
+    assert make_agent("greedy-uncertainty").use_uncertainty
+    assert make_agent("greedy-mean").footprint == "mean"
+    assert isinstance(make_agent("oracle"), OracleSelector)
+    with pytest.raises(ValueError, match="unknown agent"):
+        make_agent("clever")
+    with pytest.raises(FileNotFoundError):
+        make_agent("ppo:/nonexistent/model.zip")
+    assert parse_agent_list("random, nadir,ppo:a.zip") == ["random", "nadir", "ppo:a.zip"]
+    with pytest.raises(ValueError):
+        parse_agent_list("random,foo:bar")
+
+
+def test_maskable_ppo_needs_sb3_contrib() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("sb3_contrib") is not None:
+        pytest.skip("sb3-contrib is installed")
+    with pytest.raises(ImportError, match="pip install sb3-contrib"):
+        make_agent("maskable-ppo:model.zip")
+    from agents.train import train_policy
+
+    with pytest.raises(ImportError, match="pip install sb3-contrib"):
+        train_policy("maskable-ppo", steps=8, envs=1, out="unused", make_env=FakeBennuEnv)
+
+
+# ---------------------------------------------------------------------- SB3 policy
+
+
+@pytest.mark.parametrize("cnn_size", [32, 16])
+def test_features_extractor_shapes(cnn_size: int) -> None:
+    pytest.importorskip("stable_baselines3")
+    import torch
+
+    from agents.policy import BennuFeatures
+
+    space = FakeBennuEnv().observation_space
+    ext = BennuFeatures(space, cnn_size=cnn_size, cnn_dim=32, state_dim=16)
+    obs = {k: torch.as_tensor(np.stack([v.sample() for _ in range(4)])).float()
+           for k, v in space.spaces.items()}  # fmt: skip
+    assert ext(obs).shape == (4, 48)
+
+
+def test_train_policy_and_load_it_as_an_agent(tmp_path) -> None:
+    pytest.importorskip("stable_baselines3")
+    from agents.train import train_policy
+
+    res = train_policy("ppo", steps=64, envs=1, out=tmp_path / "run", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=32, eval_episodes=2,
+                       checkpoint_freq=32, cnn_size=16, progress=False,
+                       device="cpu")  # fmt: skip
+    assert (tmp_path / "run" / "final_model.zip").is_file()
+    assert res.best_model is not None and (tmp_path / "run" / "best_model.zip").is_file()
+    assert list((tmp_path / "run" / "checkpoints").glob("*.zip"))
+    cfg = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert cfg["eval_env_kwargs"]["sites"] == ["sandpiper"]
+    assert cfg["env_kwargs"]["sites"] == ["nightingale", "kingfisher", "osprey"]
+    agent = make_agent(f"ppo:{res.final_model}")
+    env = FakeBennuEnv()
+    obs, _ = env.reset(seed=0)
+    a, _ = agent.predict(obs)
+    assert 0 <= int(a) < G * G
+    batch = batch_observations([obs, env.reset(seed=1)[0]])
+    assert agent.predict(batch)[0].shape == (2,)
+
+
+# ------------------------------------------------------------------------ benchmark
+
+
+def test_benchmark_on_the_fake_env_writes_reports(tmp_path) -> None:
+    res = run_benchmark(["random", "nadir", "greedy-uncertainty", "oracle"], episodes=6,
+                        seed=5, make_env=FakeBennuEnv, progress=False,
+                        examples=1)  # fmt: skip
+    assert res.scenes_identical
+    seeds = {n: [r["scene_seed"] for r in recs] for n, recs in res.records.items()}
+    assert len({tuple(v) for v in seeds.values()}) == 1
+    assert [r["seed"] for r in res.records["oracle"]] == list(range(5, 11))
+    s = res.summary["oracle"]
+    assert s["n"] == 6 and s["safe_rate"] == 1.0
+    assert s["safe_rate_ci95"] == pytest.approx(list(wilson_interval(6, 6)))
+    assert res.summary["oracle"]["mean_return"] > res.summary["random"]["mean_return"]
+    assert set(s["breakdown"]) >= {"gsd_m", "viewing_angle_deg", "visibility_ratio"}
+    assert sum(b["n"] for b in s["breakdown"]["visibility_ratio"]) == 6
+    jp = write_json(res, tmp_path / "b.json")
+    data = json.loads(jp.read_text())
+    assert data["agents"]["nadir"]["n"] == 6 and data["scenes_identical"] is True
+    assert len(data["episode_records"]["random"]) == 6
+    md = write_markdown(res, tmp_path / "b.md").read_text()
+    assert "| oracle | 100.0 |" in md and "visibility_ratio" in md
+    png = write_examples_png(res, tmp_path / "b.png")
+    assert png is not None and png.stat().st_size > 0
+
+
+def test_summarize_breakdown_counts() -> None:
+    recs = [{"landed_safe": i % 2 == 0, "false_safe": False, "divert_m": 1.0, "return": 0.0,
+             "gsd_m": 0.05 + 0.01 * i} for i in range(4)]  # fmt: skip
+    s = summarize(recs, {"gsd_m": [0.05, 0.065, 0.08]})
+    rows = s["breakdown"]["gsd_m"]
+    assert [r["n"] for r in rows] == [2, 2]
+    assert [r["safe_rate"] for r in rows] == [0.5, 0.5]
+    assert s["safe_rate"] == 0.5 and s["mean_divert_m"] == 1.0
+
+
+@pytest.mark.slow
+def test_benchmark_on_the_real_env_gives_the_same_scenes(tmp_path) -> None:
+    """The live env (examples/evaluate_agents.py --quick covers it in the default suite)."""
+    res = run_benchmark(["nadir", "greedy-uncertainty", "oracle"], site="sandpiper",
+                        episodes=2, seed=0, env_kwargs=TINY, progress=False,
+                        examples=1)  # fmt: skip
+    assert res.scenes_identical
+    seeds = [[r["scene_seed"] for r in recs] for recs in res.records.values()]
+    assert seeds[0] == seeds[1] == seeds[2] and len(set(seeds[0])) == 2
+    for recs in res.records.values():
+        for r in recs:
+            assert r["site"] == "sandpiper" and r["steps"] == TINY["descent_steps"]
+            assert r["truly_safe"] in (True, False, None)
+    assert res.summary["oracle"]["safe_rate"] >= res.summary["nadir"]["safe_rate"]
+    write_json(res, tmp_path / "r.json")
+    write_markdown(res, tmp_path / "r.md")
+    assert write_examples_png(res, tmp_path / "r.png") is not None
+
+
+# ------------------------------------------------------------------------------- CLI
+
+
+def test_cli_parsers() -> None:
+    import argparse
+
+    from agents.cli import add_parsers, env_overrides
+
+    ap = argparse.ArgumentParser()
+    add_parsers(ap.add_subparsers(dest="command", required=True))
+    a = ap.parse_args(["benchmark", "--agents", "random,oracle", "--episodes", "5",
+                       "--replay-dir", "store", "--env", "grid_size=8", "--env",
+                       "gsd_schedule=(0.1, 0.05)", "--json", "x.json"])  # fmt: skip
+    assert a.site == "sandpiper" and a.episodes == 5 and a.func.__name__ == "cmd_benchmark"
+    cfg = env_overrides(a)
+    assert cfg == {"grid_size": 8, "gsd_schedule": (0.1, 0.05), "source": "replay",
+                   "replay_dir": "store"}  # fmt: skip
+    t = ap.parse_args(["train-policy", "--out", "run", "--train-sites", "osprey,kingfisher"])
+    assert t.train_sites == ("osprey", "kingfisher") and t.eval_site == "sandpiper"
+    assert t.func.__name__ == "cmd_train_policy"
+    with pytest.raises(SystemExit):
+        ap.parse_args(["benchmark", "--site", "bennu"])
+
+
+def test_screened_everywhere_still_ranks_by_probability() -> None:
+    p = np.full((S, S), 0.5, np.float32)
+    p[20:32, 20:32] = 0.9
+    obs = make_obs(p, np.full((S, S), 0.69, np.float32), threshold=0.3)
+    a, _ = greedy(k_sigma=0.0).predict(obs)
+    assert cell_rc(a)[0] >= 5 and cell_rc(a)[1] >= 5

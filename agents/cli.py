@@ -122,6 +122,36 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def demo_episodes(
+    out: Path,
+    *,
+    agents: str = "nadir,greedy,greedy-uncertainty",
+    site: str = "sandpiper",
+    episodes: int = 4,
+    seed: int = 0,
+    env: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> Path:
+    """The demo's main part: ``episodes`` live BennuHD-v0 descents per agent on the defaults.
+
+    Same scenes for every agent; writes ``episodes.md`` / ``episodes.json`` (the benchmark's
+    summary table) and ``episodes.png`` (the first episode of every agent) into ``out``;
+    returns the PNG's path.
+    """
+    from agents.benchmark import markdown, run_benchmark, write_examples_png, write_json
+    from agents.registry import parse_agent_list
+
+    res = run_benchmark(parse_agent_list(agents), site=_site(site), episodes=episodes, seed=seed,
+                        env_kwargs=env or {}, examples=1, progress=progress)  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    text = markdown(res)
+    (out / "episodes.md").write_text(text)
+    write_json(res, out / "episodes.json")
+    png = write_examples_png(res, out / "episodes.png")
+    print(text, end="")
+    return png if png is not None else out / "episodes.png"
+
+
 def add_parsers(subparsers: Any) -> None:
     """Add ``train-policy`` and ``benchmark`` to a ``bennu-hd`` subparsers object."""
     p = subparsers.add_parser("train-policy", help="train a PPO landing policy on BennuHD-v0",

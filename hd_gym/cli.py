@@ -157,9 +157,29 @@ def cmd_hazard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_kv(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with VALUE read as a Python literal when it is one (else a string)."""
+    import ast
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key.strip(), value
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The main job on the defaults: every site's terrain and ALHAT ground truth."""
+    """The main job on the defaults: BennuHD-v0 episodes, then every site's ground truth."""
     out = Path(args.out)
+    if args.episodes > 0:
+        from agents.cli import demo_episodes  # downstream of hd_gym: imported only here
+
+        env_cfg = dict(args.env or [])
+        png = demo_episodes(out, agents=args.agents, site=args.site, episodes=args.episodes,
+                            seed=args.seed, env=env_cfg)  # fmt: skip
+        print(f"wrote {png.name}, episodes.md and episodes.json to {out}/")
     rows, shades = [], {}
     for site in tqdm(list(terrain.SITES), desc="sites", unit="site"):
         row, shades[site] = _site_hazard_png(site, args.seed, args, out / f"hazard_{site}.png")
@@ -296,9 +316,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_hazard)
 
     p = sub.add_parser("demo", help="the main job on the built-in defaults")
-    _add_scene_args(p)
+    _add_scene_args(p)  # --site: the site of the episodes too
     _add_hazard_args(p)
     p.add_argument("--out", default="demo_out", help="output directory")
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=4,
+        help="BennuHD-v0 episodes per agent (0: only the ground-truth figures)",
+    )
+    p.add_argument(
+        "--agents",
+        default="nadir,greedy,greedy-uncertainty",
+        help="comma-separated agents flown on the same scenes",
+    )
+    p.add_argument(
+        "--env",
+        type=_env_kv,
+        action="append",
+        metavar="KEY=VALUE",
+        help="BennuHD-v0 config override (repeatable), e.g. --env image_size=128",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("generate", help="render a dataset of frames, labels and metadata")

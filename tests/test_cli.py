@@ -38,8 +38,19 @@ def test_terrain_command_saves_dem_and_mesh(tmp_path: Path) -> None:
     assert mesh.stat().st_size > 0
 
 
-def test_demo_covers_every_site(tmp_path: Path) -> None:
-    assert main(["demo", *SMALL, "--out", str(tmp_path)]) == 0
+TINY_ENV = ["image_size=64", "obs_size=32", "grid_size=8", "mc_samples=2", "descent_steps=2",
+            "extent_m=12.8", "resolution_m=0.1"]  # fmt: skip
+
+
+def test_demo_flies_episodes_and_covers_every_site(tmp_path: Path) -> None:
+    env = [a for kv in TINY_ENV for a in ("--env", kv)]
+    assert main(["demo", *SMALL, "--episodes", "2", "--agents", "nadir,greedy-uncertainty",
+                 *env, "--out", str(tmp_path)]) == 0  # fmt: skip
+    table = (tmp_path / "episodes.md").read_text()
+    assert "| nadir |" in table and "| greedy-uncertainty |" in table
+    assert (tmp_path / "episodes.png").stat().st_size > 0
+    ep = json.loads((tmp_path / "episodes.json").read_text())
+    assert ep["episodes"] == 2 and ep["scenes_identical"]
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert [r["site"] for r in rows] == ["nightingale", "kingfisher", "osprey", "sandpiper"]
     assert all(0.0 <= r["safe_percent"] <= 100.0 for r in rows)

@@ -367,10 +367,11 @@ class GreedySelector(Selector):
 
     Score of a cell: the footprint filter (``"min"`` erosion or ``"mean"``) of P(safe) at its
     centre (``min`` adds 0.1 x the mean, so cells whose worst pixel ties are ranked by their
-    average) minus ``divert_weight`` per metre of divert. With ``use_uncertainty`` pixels whose
-    predictive entropy exceeds the threshold (``threshold`` in nats; default the observation's
-    ``entropy_threshold``, else the bound env's) count as unsafe (P = 0); 0.01 x the unscreened
-    score is added so that a view screened everywhere is still ranked by P(safe).
+    average) minus ``divert_weight`` per metre of divert. With ``use_uncertainty`` only pixels
+    the screened prediction calls safe keep their P (P > 0.5 and predictive entropy at most the
+    threshold: ``threshold`` in nats, default the observation's ``entropy_threshold``, else the
+    bound env's); the rest count as unsafe (P = 0). 0.01 x the unscreened score is added so
+    that a view screened everywhere is still ranked by P(safe).
     """
 
     def __init__(
@@ -409,7 +410,10 @@ class GreedySelector(Selector):
         """Per-pixel P(safe) at observation resolution, screened when ``use_uncertainty``."""
         p = _decode_prob(obs)
         if self.use_uncertainty:
-            p = np.where(_decode_entropy_nats(obs) > self.entropy_threshold(obs), 0.0, p)
+            # the paper's screened prediction: safe only where P > 0.5 and the entropy is at
+            # or below the threshold; everything else (uncertain or confidently unsafe) is 0
+            unsafe = (_decode_entropy_nats(obs) > self.entropy_threshold(obs)) | (p <= 0.5)
+            p = np.where(unsafe, 0.0, p)
         return p.astype(np.float32)
 
     def _footprint_score(self, p: np.ndarray, obs: Mapping[str, np.ndarray]) -> np.ndarray:

@@ -534,3 +534,15 @@ def test_screened_everywhere_still_ranks_by_probability() -> None:
     obs = make_obs(p, np.full((S, S), 0.69, np.float32), threshold=0.3)
     a, _ = greedy(k_sigma=0.0).predict(obs)
     assert cell_rc(a)[0] >= 5 and cell_rc(a)[1] >= 5
+
+
+def test_screening_treats_confident_unsafe_as_unsafe() -> None:
+    # the paper's screened prediction is safe only where P > 0.5 and the entropy is low: a
+    # certain P = 0.3 block must not outrank an uncertain P = 0.9 one (all screened: the
+    # unscreened P decides)
+    p = np.zeros((S, S), np.float32)
+    h = np.full((S, S), 0.69, np.float32)
+    p[0:12, 0:12], h[0:12, 0:12] = 0.3, 0.0
+    p[20:32, 20:32] = 0.9
+    a, _ = greedy(k_sigma=0.0).predict(make_obs(p, h, threshold=0.3))
+    assert cell_rc(a)[0] >= 5 and cell_rc(a)[1] >= 5

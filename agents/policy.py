@@ -89,7 +89,8 @@ class BennuCellScores(BaseFeaturesExtractor):
     """Fully convolutional cell scores for the ``G x G`` grid action, plus value features.
 
     A small CNN on the stacked maps and two coordinate channels (offset from the image centre,
-    so that divert costs can be learnt) is pooled to ``grid_size x grid_size`` and reduced by
+    so that divert costs can be learnt) reads every cell's patch (with a margin) into a
+    ``grid_size x grid_size`` feature map, mixes neighbouring cells and reduces them by
     a 1x1 conv to one score per cell: the first ``G*G`` outputs, in action order (row-major,
     row 0 at the top). The rest are value features: the pooled trunk and an MLP of the state.
     With an empty policy MLP and :func:`init_cell_policy` the action logits start as these
@@ -102,7 +103,7 @@ class BennuCellScores(BaseFeaturesExtractor):
         observation_space: gym.spaces.Dict,
         *,
         grid_size: int = 16,
-        channels: int = 32,
+        channels: int = 24,
         state_dim: int = 32,
         map_keys: tuple[str, ...] = MAP_KEYS,
     ) -> None:
@@ -122,12 +123,16 @@ class BennuCellScores(BaseFeaturesExtractor):
         yy, xx = torch.meshgrid(lin, lin, indexing="ij")
         self.register_buffer("coords", torch.stack([xx, yy])[None], persistent=False)
         c = channels
+        # The first conv reads each cell's patch of the maps with half a patch of margin on
+        # every side (stride P = map side / G, kernel P + 2 (P // 2)), so the rest of the trunk
+        # works at G x G. PPO's minibatch updates dominate a CPU run, and this costs a sixth
+        # of a full-resolution trunk.
+        p = size // grid_size
         self.trunk = nn.Sequential(
-            nn.Conv2d(len(keys) + 2, c, 5, padding=2),
+            nn.Conv2d(len(keys) + 2, c, p + 2 * (p // 2), stride=p, padding=p // 2),
             nn.ReLU(),
             nn.Conv2d(c, c, 3, padding=1),
             nn.ReLU(),
-            nn.AdaptiveAvgPool2d(grid_size),
             nn.Conv2d(c, c, 3, padding=1),
             nn.ReLU(),
         )

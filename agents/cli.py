@@ -86,6 +86,8 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         cnn_size=args.cnn_size,
         policy=args.policy,
+        warm_start=args.warm_start,
+        warm_start_steps=args.warm_start_steps,
     )
     print(json.dumps(asdict(res), indent=2))
     return 0
@@ -174,6 +176,18 @@ def add_parsers(subparsers: Any) -> None:
         choices=("cells", "cnn"),
         default="cells",
         help="cells: fully convolutional cell scores; cnn: CNN + dense head",
+    )
+    p.add_argument(
+        "--warm-start",
+        default=None,
+        metavar="AGENT",
+        help="imitate this agent first (e.g. greedy-uncertainty), then PPO",
+    )
+    p.add_argument(
+        "--warm-start-steps",
+        type=int,
+        default=15_000,
+        help="teacher decisions collected for the warm start",
     )
     _common(p)
     p.set_defaults(func=cmd_train_policy)

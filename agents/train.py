@@ -30,7 +30,15 @@ import numpy as np
 
 from agents.registry import require_sb3_contrib
 
-__all__ = ["ALGOS", "EVAL_SITE", "TRAIN_SITES", "TrainResult", "make_vec_env", "train_policy"]
+__all__ = [
+    "ALGOS",
+    "EVAL_SITE",
+    "TRAIN_SITES",
+    "TrainResult",
+    "behaviour_clone",
+    "make_vec_env",
+    "train_policy",
+]
 
 ALGOS = ("ppo", "maskable-ppo")
 TRAIN_SITES = ("nightingale", "kingfisher", "osprey")
@@ -102,6 +110,97 @@ def make_vec_env(
     return venv
 
 
+def _teacher_data(
+    env: Any, teacher: Any, steps: int, seed: int, gamma: float
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """``steps`` (observation, teacher action, discounted return-to-go) triples from ``env``."""
+    obs_list: list[dict[str, np.ndarray]] = []
+    actions: list[int] = []
+    returns: list[float] = []
+    episode = 0
+    obs, _ = env.reset(seed=seed)
+    rewards: list[float] = []
+    while len(obs_list) < steps or rewards:
+        masks = env.unwrapped.action_masks()
+        action, _ = teacher.predict(obs, deterministic=True, action_masks=masks)
+        obs_list.append(obs)
+        actions.append(int(action))
+        obs, reward, terminated, truncated, _ = env.step(action)
+        rewards.append(float(reward))
+        if terminated or truncated:
+            g, rtg = 0.0, []
+            for r in reversed(rewards):
+                g = r + gamma * g
+                rtg.append(g)
+            returns.extend(reversed(rtg))
+            rewards = []
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+    batch = {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
+    return batch, np.asarray(actions, np.int64), np.asarray(returns, np.float32)
+
+
+def behaviour_clone(
+    model: Any,
+    env: Any,
+    teacher: str | Any = "greedy-uncertainty",
+    *,
+    steps: int = 15_000,
+    epochs: int = 8,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Warm-start an SB3 actor-critic ``model`` by imitating ``teacher`` on ``env``.
+
+    Rolls the teacher (an agent name for :func:`agents.make_agent`, or an object with
+    ``predict``) for ``steps`` decisions, then fits the policy's action distribution to its
+    actions (cross-entropy) and the value head to the discounted returns it obtained (MSE).
+    PPO then starts from the teacher's behaviour instead of a uniform policy and can only
+    have to improve on it. Returns the final losses and the teacher's agreement rate.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from agents.registry import make_agent
+
+    agent = make_agent(teacher, env=env) if isinstance(teacher, str) else teacher
+    obs, actions, returns = _teacher_data(env, agent, steps, seed, float(model.gamma))
+    policy = model.policy
+    policy.set_training_mode(True)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    gen = np.random.default_rng(seed)
+    n = len(actions)
+    stats: dict[str, float] = {}
+    for _ in tqdm(range(epochs), desc="behaviour cloning", unit="epoch", disable=not progress):
+        order = gen.permutation(n)
+        for start in range(0, n, batch_size):
+            idx = order[start : start + batch_size]
+            obs_t, _ = policy.obs_to_tensor({k: v[idx] for k, v in obs.items()})
+            act_t = torch.as_tensor(actions[idx], device=policy.device)
+            ret_t = torch.as_tensor(returns[idx], device=policy.device)
+            values, log_prob, _ = policy.evaluate_actions(obs_t, act_t)
+            policy_loss = -log_prob.mean()
+            value_loss = torch.nn.functional.mse_loss(values.flatten(), ret_t)
+            opt.zero_grad()
+            (policy_loss + 0.5 * value_loss).backward()
+            opt.step()
+            stats = {"policy_loss": policy_loss.item(), "value_loss": value_loss.item()}
+    policy.set_training_mode(False)
+    with torch.no_grad():
+        agree = 0
+        for start in range(0, n, batch_size):
+            sl = slice(start, start + batch_size)
+            obs_t, _ = policy.obs_to_tensor({k: v[sl] for k, v in obs.items()})
+            agree += int((policy._predict(obs_t, deterministic=True).cpu().numpy()
+                          == actions[sl]).sum())  # fmt: skip
+    stats["agreement"] = agree / n
+    stats["teacher_mean_return"] = float(returns.mean())
+    stats["samples"] = float(n)
+    return stats
+
+
 class _Progress:
     """A tqdm progress bar as an SB3 callback (SB3's own bar needs ``rich``)."""
 
@@ -151,6 +250,8 @@ def train_policy(
     cnn_size: int = 64,
     policy: str = "cells",
     algo_kwargs: Mapping[str, Any] | None = None,
+    warm_start: str | None = None,
+    warm_start_steps: int = 15_000,
     env_id: str = "BennuHD-v0",
     make_env: Callable[..., Any] | None = None,
     verbose: int = 0,
@@ -164,6 +265,9 @@ def train_policy(
     :class:`agents.policy.BennuCellScores`) or ``"cnn"`` (:class:`agents.policy.BennuFeatures`
     with a dense head). ``algo_kwargs`` override :data:`PPO_DEFAULTS`; ``n_steps`` and
     ``batch_size`` are clamped so a short run does not collect far more than ``steps``.
+    ``warm_start``: an agent name (e.g. ``"greedy-uncertainty"``) to imitate for
+    ``warm_start_steps`` decisions on a training env before PPO (:func:`behaviour_clone`);
+    the PPO steps count on top of those.
     """
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
@@ -212,6 +316,17 @@ def train_policy(
         )
         if policy == "cells":
             init_cell_policy(model)
+        warm: dict[str, float] | None = None
+        if warm_start is not None:
+            from agents.registry import make_bennu_env
+
+            teacher_env = (make_bennu_env(env_id, **train_kw) if make_env is None
+                           else make_env(**train_kw))  # fmt: skip
+            try:
+                warm = behaviour_clone(model, teacher_env, warm_start, steps=warm_start_steps,
+                                       seed=seed + 20_000, progress=progress)  # fmt: skip
+            finally:
+                teacher_env.close()
         callbacks: list[Any] = []
         if checkpoint_freq > 0:
             callbacks.append(CheckpointCallback(
@@ -243,6 +358,9 @@ def train_policy(
             "hyperparameters": hp,
             "cnn_size": cnn_size,
             "policy": policy,
+            "warm_start": warm_start,
+            "warm_start_steps": warm_start_steps if warm_start else 0,
+            "warm_start_stats": warm,
             "device": str(model.device),
             "tensorboard": tb is not None,
         }

@@ -395,6 +395,27 @@ def test_make_agent_registry() -> None:
         parse_agent_list("random,foo:bar")
 
 
+def test_behaviour_clone_learns_the_teacher(tmp_path) -> None:
+    pytest.importorskip("stable_baselines3")
+    from agents.train import train_policy
+
+    train_policy("ppo", steps=16, envs=1, out=tmp_path / "bc", seed=0, make_env=FakeBennuEnv,
+                 eval_freq=0, checkpoint_freq=0, progress=False, device="cpu",
+                 warm_start="greedy-uncertainty", warm_start_steps=600)  # fmt: skip
+    cfg = json.loads((tmp_path / "bc" / "train_config.json").read_text())
+    stats = cfg["warm_start_stats"]
+    assert stats["samples"] >= 600
+    assert stats["agreement"] > 10 / (G * G)  # far above a uniform policy's 1 / G^2
+    agent = make_agent(f"ppo:{tmp_path / 'bc' / 'final_model.zip'}")
+    teacher = make_agent("greedy-uncertainty", env=FakeBennuEnv())
+    env = FakeBennuEnv()
+    same = 0
+    for i in range(20):
+        obs, _ = env.reset(seed=1000 + i)
+        same += int(agent.predict(obs)[0]) == int(teacher.predict(obs)[0])
+    assert same >= 4  # a uniform policy would match about 20 / G^2 times
+
+
 def test_maskable_ppo_needs_sb3_contrib() -> None:
     import importlib.util
 

@@ -185,6 +185,15 @@ def test_unreadable_scene_is_skipped_with_a_warning(store: Path, tmp_path: Path)
     assert src.skipped_scenes == 1 and "truncated" in src.skipped["sandpiper-0001"]
     rng = np.random.default_rng(0)
     assert {src.new_scene(rng).meta["replay_scene"] for _ in range(10)} == {"sandpiper-0000"}
+    import gymnasium as gym
+
+    with pytest.warns(ReplayWarning):
+        env = gym.make("BennuHD-v0", config={**TINY, "source": "replay", "replay_dir": str(copy)})
+        _, info = env.reset(seed=0)
+    assert info["skipped_scenes"] == 1  # the episode says what was left out
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert info["skipped_scenes"] == 1
+    env.close()
     shutil.rmtree(copy / "scenes/sandpiper-0000")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ReplayWarning)

@@ -392,6 +392,8 @@ class BennuHDEnv(gym.Env):
             "level": int(self.current_view.level),
             "aim_xy": (self._aim() if aim is None else aim).copy(),
             "divert_budget_left_m": float(self._budget_left),
+            # stored scenes that failed to read and were left out (replay; 0 when live)
+            "skipped_scenes": int(getattr(self.source, "skipped_scenes", 0)),
         }
         if step_info:
             info.update(step_info)

@@ -1,7 +1,8 @@
 """Train a PPO landing policy on BennuHD-v0 and score it against the greedy selector.
 
     bennu-hd precompute runs/replay --scenes 64          # the fast replay store, once
-    python examples/train_ppo.py --replay-dir runs/replay --steps 200000 --envs 4 --out runs/ppo
+    python examples/train_ppo.py --replay-dir runs/replay --steps 250000 --envs 4 --out runs/ppo \
+        --warm-start greedy-uncertainty
     python examples/train_ppo.py --quick --out /tmp/ppo   # a few steps on a tiny live env
 
 Trains on Nightingale, Kingfisher and Osprey, evaluates on the held-out Sandpiper every
@@ -33,6 +34,8 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=50)
     ap.add_argument("--eval-freq", type=int, default=10_000)
     ap.add_argument("--benchmark-episodes", type=int, default=50)
+    ap.add_argument("--warm-start", default=None, help="imitate this agent first")
+    ap.add_argument("--warm-start-steps", type=int, default=15_000)
     ap.add_argument("--quick", action="store_true", help="tiny live env, 16 steps (for tests)")
     args = ap.parse_args()
 
@@ -44,11 +47,13 @@ def main() -> None:
         env_kwargs.update(TINY)
         args.steps, args.envs, args.eval_freq, args.eval_episodes = 16, 1, 8, 1
         args.benchmark_episodes = 1
+        args.warm_start_steps = min(args.warm_start_steps, 16)
         extra = dict(cnn_size=16, checkpoint_freq=8, device="cpu",
                      algo_kwargs={"n_steps": 8, "batch_size": 8, "n_epochs": 1})  # fmt: skip
     res = train_policy(args.algo, steps=args.steps, envs=args.envs, out=args.out, seed=args.seed,
                        env_kwargs=env_kwargs, eval_freq=args.eval_freq,
-                       eval_episodes=args.eval_episodes,
+                       eval_episodes=args.eval_episodes, warm_start=args.warm_start,
+                       warm_start_steps=args.warm_start_steps,
                        **{"device": args.device, **extra})  # fmt: skip
     print(
         f"trained {res.algo} for {res.steps} steps in {res.seconds:.1f} s on {res.device}: "

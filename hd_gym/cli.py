@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--episodes",
         type=int,
-        default=4,
+        default=8,
         help="BennuHD-v0 episodes per agent (0: only the ground-truth figures)",
     )
     p.add_argument(

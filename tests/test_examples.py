@@ -41,6 +41,7 @@ def test_evaluate_agents(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_train_ppo(tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
-    out = run_example("train_ppo.py", "--quick", "--out", str(tmp_path / "ppo"), timeout=1200)
+    out = run_example("train_ppo.py", "--quick", "--warm-start", "greedy-uncertainty", "--out",
+                      str(tmp_path / "ppo"), timeout=1200)  # fmt: skip
     assert "trained ppo" in out and (tmp_path / "ppo" / "final_model.zip").is_file()
     assert "| greedy-uncertainty |" in out

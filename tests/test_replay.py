@@ -352,7 +352,9 @@ def test_replay_agrees_with_live_views(store: Path) -> None:
         near = a["off_nadir_deg"] < 3.0
         assert a["label_agreement"] >= (0.95 if near else 0.7)
         assert a["centre_error_gsd"] <= 1.0
-        assert a["prob_abs_diff"] <= 0.1
+        # the crop of a wide nadir view sees the ground from up to ~20 deg off its axis at this
+        # low altitude; BICNet's answer moves with the perspective (and with the checkpoint)
+        assert a["prob_abs_diff"] <= (0.1 if a["off_nadir_deg"] < 15.0 else 0.2)
 
 
 def test_rescaled_views(store: Path) -> None:

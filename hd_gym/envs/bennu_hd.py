@@ -176,9 +176,9 @@ class BennuHDEnv(gym.Env):
         v = self.current_view
         r, c = self._centers[:, 0], self._centers[:, 1]
         seen = v.valid[r, c]
-        xy = v.points[r, c, :2].astype(np.float64)
-        with np.errstate(invalid="ignore"):
-            d = np.linalg.norm(xy - self._aim(), axis=1)
+        xy = v.points[r, c, :2]
+        aim = self._aim()
+        d = np.hypot(xy[:, 0] - aim[0], xy[:, 1] - aim[1])  # float64 (aim is float64)
         return seen, np.where(seen, d, np.inf)
 
     def action_masks(self) -> np.ndarray:
@@ -375,7 +375,8 @@ class BennuHDEnv(gym.Env):
             np.float64,
         )  # fmt: skip
         sp = self.observation_space["state"]
-        state = np.clip(np.nan_to_num(state), sp.low, sp.high).astype(np.float32)
+        state[np.isnan(state)] = 0.0  # +-inf is clipped to the bounds below
+        state = np.clip(state, sp.low, sp.high).astype(np.float32)
         return {
             "image": down(np.ascontiguousarray(v.image, np.uint8))[None].copy(),
             "safety": _to_u8(safety)[None],
@@ -431,7 +432,8 @@ def _to_u8(a: np.ndarray) -> np.ndarray:
     """Round a float map already scaled to 0..255 into uint8 (NaN -> 0), clipping."""
     out = np.rint(a, out=a) if a.flags.writeable else np.rint(a)
     np.clip(out, 0.0, 255.0, out=out)
-    return np.nan_to_num(out, copy=False).astype(np.uint8)
+    out[np.isnan(out)] = 0.0  # np.nan_to_num costs 5x more on these small maps
+    return out.astype(np.uint8)
 
 
 def _as_index(action: Any, n: int) -> int:

@@ -506,7 +506,6 @@ def test_summarize_breakdown_counts() -> None:
     assert s["safe_rate"] == 0.5 and s["mean_divert_m"] == 1.0
 
 
-@pytest.mark.slow
 def test_benchmark_on_the_real_env_gives_the_same_scenes(tmp_path) -> None:
     """The live env (examples/evaluate_agents.py --quick covers it in the default suite)."""
     res = run_benchmark(["nadir", "greedy-uncertainty", "oracle"], site="sandpiper",

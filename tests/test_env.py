@@ -53,7 +53,6 @@ def test_ids_registered_and_idempotent() -> None:
     assert gym.spec("BennuHD-v0").max_episode_steps is None  # episodes end by termination
 
 
-@pytest.mark.slow  # a fresh interpreter imports torch: ~10 s idle, much more on a busy CPU
 def test_fresh_process_import_is_light_and_namespaced_make_works() -> None:
     code = (
         "import sys, hd_gym\n"
@@ -420,7 +419,6 @@ def test_every_registered_id_passes_the_checkers(env_id: str) -> None:
     _checks(env_id, **{**SMALL, "obs_size": 64, "mc_samples": 1, "sites": ("kingfisher",)})
 
 
-@pytest.mark.slow  # ~25 s on an idle 2-core machine, minutes when the CPU is shared
 def test_default_config_passes_the_gymnasium_checker() -> None:
     from gymnasium.utils.env_checker import check_env
 

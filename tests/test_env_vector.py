@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
-import pytest
 
 import hd_gym  # noqa: F401 - registers the envs
 
@@ -42,7 +41,6 @@ def test_sync_vector_env() -> None:
         sync.close()
 
 
-@pytest.mark.slow  # spawned workers import torch (~10 s idle, minutes on a busy CPU)
 def test_sync_and_async_vector_envs_agree() -> None:
     sync = gym.make_vec("BennuHD-v0", num_envs=2, vectorization_mode="sync", **SMALL)
     asyn = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="async",
@@ -60,7 +58,6 @@ def test_sync_and_async_vector_envs_agree() -> None:
         asyn.close()
 
 
-@pytest.mark.slow  # spawned workers import torch
 def test_sb3_subproc_vec_env() -> None:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import SubprocVecEnv

@@ -38,7 +38,6 @@ def test_evaluate_agents(tmp_path: Path) -> None:
     assert (tmp_path / "benchmark.md").is_file() and (tmp_path / "examples.png").is_file()
 
 
-@pytest.mark.slow
 def test_train_ppo(tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
     out = run_example("train_ppo.py", "--quick", "--warm-start", "greedy-uncertainty", "--out",

@@ -1,4 +1,4 @@
-"""The README's quick start runs as written (so it cannot rot)."""
+"""The README's code runs as written (so it cannot rot)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,44 @@ import pytest
 from hd_gym import reference
 
 ROOT = Path(__file__).resolve().parents[1]
+MAKE = 'gym.make("BennuHD-v0", render_mode="rgb_array")'
+TINY = ('dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8, '
+        'mc_samples=2, descent_steps=2)')  # fmt: skip
 
 
-def test_readme_quick_start_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+def _block(containing: str) -> str:
     text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert blocks, "the README has no python quick start"
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if containing in b]
+    assert blocks, f"the README has no python block with {containing!r}"
+    return blocks[0]
+
+
+def test_readme_simulator_walkthrough_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    code = _block("terrain.generate")
     if reference.data_dir() is None or not (ROOT.parent / "shared" / "data").exists():
-        pytest.skip("the quick start loads ../shared/data/bennu_radar_nolan2013.obj")
+        pytest.skip("the walkthrough loads ../shared/data/bennu_radar_nolan2013.obj")
     monkeypatch.chdir(ROOT)
     namespace: dict = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - our own README
     assert 0.0 < namespace["h"].safe_fraction < 1.0
     assert namespace["frame"].image.shape == (256, 256)
+
+
+def _run_env_example(code: str) -> dict:
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    info = namespace["info"]
+    assert isinstance(info["landed_safe"], bool)
+    assert namespace["panel"].ndim == 3 and namespace["panel"].shape[2] == 3
+    return namespace
+
+
+def test_readme_env_example_runs_on_a_tiny_config() -> None:
+    code = _block(MAKE)
+    assert MAKE in code
+    _run_env_example(code.replace(MAKE, MAKE[:-1] + f", **{TINY})"))
+
+
+def test_readme_env_example_runs_as_written() -> None:
+    ns = _run_env_example(_block(MAKE))
+    assert ns["obs"]["safety"].shape == (1, 64, 64)

@@ -371,7 +371,6 @@ def test_rescaled_views(store: Path) -> None:
     assert not v.valid.any()
 
 
-@pytest.mark.slow
 def test_replay_agrees_with_live_views_default_config(tmp_path: Path) -> None:
     """The env defaults (51.2 m at 5 cm, 256 px, 3 levels, T = 8) over one scene."""
     cfg = make_config(sites=("osprey",))

@@ -6,7 +6,6 @@ import hashlib
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -424,17 +423,12 @@ def test_hillshade_of_terrain_is_dark_with_shadows() -> None:
 # ----------------------------------------------------------------------------- slow
 
 
-@pytest.mark.slow
-def test_default_size_generation_time() -> None:
-    generate("sandpiper", 0)  # warm-up (numba compile/cache load, gravity model)
-    t0 = time.perf_counter()
+def test_default_size_generation() -> None:
+    # its time is bench/bench_terrain.py's business, not a test's
     dem = generate("sandpiper", 1)
-    elapsed = time.perf_counter() - t0
-    assert dem.shape == (1024, 1024)
-    assert elapsed < 5.0
+    assert dem.shape == (1024, 1024) and np.isfinite(dem.elevation).all()
 
 
-@pytest.mark.slow
 def test_alhat_safe_fraction_orders_sites() -> None:
     hazard = pytest.importorskip("hd_gym.hazard")
     safe = {}

@@ -113,16 +113,19 @@ def main() -> None:
         action_space = gym.spaces.Discrete(g * g)
 
     torch.set_num_threads(max(torch.get_num_threads(), 1))
-    model = PPO("MultiInputPolicy", _Spaces(), policy_kwargs=policy_kwargs(cnn_size=min(s, 64)),
-                n_steps=8, batch_size=8, device="cpu")  # fmt: skip
-    print(
-        f"\nPPO policy ({sum(p.numel() for p in model.policy.parameters()):,} parameters, "
-        f"{torch.get_num_threads()} threads)"
-    )
-    for n in (1, 64):
-        b = batch_observations([_obs(rng, s) for _ in range(n)])
-        ms = _median_ms(lambda b=b: model.predict(b, deterministic=True), max(args.repeats // 4, 5))
-        print(f"{'predict, batch ' + str(n):>20} {ms:>10.3f} ms")
+    for kind in ("cells", "cnn"):  # the default per-cell scorer, then the dense-head CNN
+        kw = policy_kwargs(cnn_size=min(s, 64), kind=kind, grid_size=g)
+        model = PPO("MultiInputPolicy", _Spaces(), policy_kwargs=kw, n_steps=8, batch_size=8,
+                    device="cpu")  # fmt: skip
+        print(
+            f"\nPPO policy '{kind}' ({sum(p.numel() for p in model.policy.parameters()):,} "
+            f"parameters, {torch.get_num_threads()} threads)"
+        )
+        for n in (1, 64):
+            b = batch_observations([_obs(rng, s) for _ in range(n)])
+            ms = _median_ms(lambda b=b, m=model: m.predict(b, deterministic=True),
+                            max(args.repeats // 4, 5))  # fmt: skip
+            print(f"{'predict, batch ' + str(n):>20} {ms:>10.3f} ms")
 
 
 if __name__ == "__main__":

@@ -9,38 +9,19 @@ key as ``--env KEY=VALUE`` (repeatable; VALUE a Python literal, e.g. ``--env gri
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from hd_gym.cli import env_kv, site_choice
+
 __all__ = ["add_parsers", "cmd_benchmark", "cmd_train_policy", "env_overrides"]
-
-SITES = ("nightingale", "kingfisher", "osprey", "sandpiper")
-
-
-def _kv(text: str) -> tuple[str, Any]:
-    key, sep, value = text.partition("=")
-    if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        parsed: Any = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        parsed = value
-    return key.strip(), parsed
-
-
-def _site(text: str) -> str:
-    s = text.strip().lower()
-    if s not in SITES:
-        raise argparse.ArgumentTypeError(f"unknown site {text!r}; choose one of {', '.join(SITES)}")
-    return s
 
 
 def _sites(text: str) -> tuple[str, ...]:
-    return tuple(_site(s) for s in text.split(",") if s.strip())
+    return tuple(site_choice(s) for s in text.split(",") if s.strip())
 
 
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -55,7 +36,7 @@ def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay-dir", type=Path, default=None,
                    help="replay store from `bennu-hd precompute` (source='replay')")  # fmt: skip
-    p.add_argument("--env", type=_kv, action="append", metavar="KEY=VALUE",
+    p.add_argument("--env", type=env_kv, action="append", metavar="KEY=VALUE",
                    help="env config override (repeatable), e.g. --env grid_size=8")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -143,7 +124,7 @@ def demo_episodes(
     from agents.benchmark import markdown, run_benchmark, write_examples_png, write_json
     from agents.registry import parse_agent_list
 
-    res = run_benchmark(parse_agent_list(agents), site=_site(site), episodes=episodes, seed=seed,
+    res = run_benchmark(parse_agent_list(agents), site=site, episodes=episodes, seed=seed,
                         env_kwargs=env or {}, examples=1, progress=progress)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     text = markdown(res)
@@ -165,7 +146,7 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, required=True, help="run directory")
     p.add_argument("--train-sites", type=_sites, default=("nightingale", "kingfisher", "osprey"),
                    help="comma-separated training sites")  # fmt: skip
-    p.add_argument("--eval-site", type=_site, default="sandpiper", help="held-out site")
+    p.add_argument("--eval-site", type=site_choice, default="sandpiper", help="held-out site")
     p.add_argument("--eval-freq", type=int, default=10_000, help="env steps between evals")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps, 0 = off")
@@ -198,7 +179,7 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle",
                    help="comma-separated: random, nadir, greedy, greedy-uncertainty, "
                    "greedy-mean, oracle, ppo:PATH, maskable-ppo:PATH")  # fmt: skip
-    p.add_argument("--site", type=_site, default="sandpiper")
+    p.add_argument("--site", type=site_choice, default="sandpiper")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     p.add_argument("--md", type=Path, default=None, help="write a Markdown report")

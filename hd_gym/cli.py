@@ -34,7 +34,8 @@ from hd_gym import hazard as hz
 from hd_gym import reference, terrain, viz
 
 
-def _site_choice(name: str) -> str:
+def site_choice(name: str) -> str:
+    """argparse type: a site preset name, lower-cased, or an error listing the presets."""
     key = name.strip().lower()
     if key not in terrain.SITES:
         raise argparse.ArgumentTypeError(
@@ -51,7 +52,7 @@ def _positive(text: str) -> float:
 
 
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--site", type=_site_choice, default="sandpiper",
+    p.add_argument("--site", type=site_choice, default="sandpiper",
                    help=f"TAG-site preset: {', '.join(terrain.SITES)}")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="terrain seed")
     p.add_argument("--extent", type=_positive, default=51.2, help="DEM side in metres")
@@ -157,7 +158,7 @@ def cmd_hazard(args: argparse.Namespace) -> int:
     return 0
 
 
-def _env_kv(text: str) -> tuple[str, object]:
+def env_kv(text: str) -> tuple[str, object]:
     """``KEY=VALUE`` with VALUE read as a Python literal when it is one (else a string)."""
     import ast
 
@@ -264,10 +265,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError("--train-sites/--val-site need --data-root DIR (datasets DIR/<site>)")
     train_dirs = list(args.train or [])
     if args.train_sites:
-        train_dirs += [str(root / _site_choice(s)) for s in args.train_sites.split(",") if s]
+        train_dirs += [str(root / site_choice(s)) for s in args.train_sites.split(",") if s]
     val_dirs = list(args.val or [])
     if args.val_site:
-        val_dirs.append(str(root / _site_choice(args.val_site)))
+        val_dirs.append(str(root / site_choice(args.val_site)))
     if not train_dirs or not val_dirs:
         raise ValueError("give training data (--train or --train-sites) and validation data "
                          "(--val or --val-site)")  # fmt: skip
@@ -332,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--env",
-        type=_env_kv,
+        type=env_kv,
         action="append",
         metavar="KEY=VALUE",
         help="BennuHD-v0 config override (repeatable), e.g. --env image_size=128",

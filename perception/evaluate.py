@@ -246,10 +246,11 @@ def evaluate(
     extra: dict[str, float] = {}
     if samp_p:
         p, e, lab = (np.concatenate(a) for a in (samp_p, samp_e, samp_l))
+        called_safe = p > 0.5
         extra = {
             "ece": expected_calibration_error(p, lab),
-            "auroc_entropy_error": error_detection_auroc(e, p > 0.5, lab),
-            "pavpu": pavpu(p > 0.5, e, lab, threshold),
+            "auroc_entropy_error": error_detection_auroc(e, called_safe, lab),
+            "pavpu": pavpu(called_safe, e, lab, threshold),
             "pixels": int(p.size),
         }
     return Evaluation(
@@ -315,8 +316,8 @@ def _per_image_figure(ev: Evaluation, title: str) -> np.ndarray:
 
 
 def _example_panel(ex: dict[str, Any], threshold: float, size: int = 256) -> np.ndarray:
-    img = viz.fit(viz.to_rgb(ex["image"]), size)
     base = viz.to_rgb(ex["image"])
+    img = viz.fit(base, size)
     without = viz.blend(base, viz.confusion_rgb(ex["pred_without"], ex["label"]), 0.6)
     with_u = viz.blend(base, viz.confusion_rgb(ex["pred_with"], ex["label"]), 0.6)
     ent = viz.colorize(ex["entropy"], 0.0, LN2)

@@ -20,7 +20,13 @@ from pathlib import Path
 
 from perception.default import DEFAULT_CHECKPOINT
 from perception.evaluate import Evaluation, evaluate, write_report
-from perception.train import TrainConfig, load_checkpoint, manifest_sha256, train
+from perception.train import (
+    TrainConfig,
+    checkpoint_meta,
+    load_checkpoint,
+    manifest_sha256,
+    train,
+)
 
 __all__ = ["RUNS", "RunSpec", "run_experiments", "trained_checkpoint"]
 
@@ -72,7 +78,7 @@ def trained_checkpoint(
     out = Path(runs_root) / spec.name
     last = out / "last.pt"
     if last.is_file():
-        _, meta = load_checkpoint(last)
+        meta = checkpoint_meta(last)
         if meta.get("entropy_threshold") is not None and meta.get("epoch", 0) >= epochs:
             return last
     elif _is_shipped_run(spec, root, epochs, seed):
@@ -92,7 +98,7 @@ def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
     """Whether the shipped checkpoint was trained by ``spec`` on the datasets under ``root``."""
     if not DEFAULT_CHECKPOINT.is_file():
         return False
-    _, meta = load_checkpoint(DEFAULT_CHECKPOINT)
+    meta = checkpoint_meta(DEFAULT_CHECKPOINT)
     cfg = meta.get("config", {})
     want = [*spec.train_sites, spec.val_site]
     have = [Path(d).name for d in [*cfg.get("train_dirs", []), *cfg.get("val_dirs", [])]]
@@ -112,8 +118,9 @@ def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
     return True
 
 
-def _eval(ckpt: Path, data: Path, mode: str, samples: int, seed: int, progress: bool) -> Evaluation:
-    model, meta = load_checkpoint(ckpt)
+def _eval(loaded: tuple, data: Path, mode: str, samples: int, seed: int,
+          progress: bool) -> Evaluation:  # fmt: skip
+    model, meta = loaded
     return evaluate(
         model,
         data,
@@ -138,20 +145,19 @@ def run_experiments(
 ) -> dict[str, dict[str, Path]]:
     """Train what is missing, evaluate, and write both experiments' reports into ``out_dir``."""
     root = Path(data_root)
-    needed = (
-        {"nko"} | ({"nko_roughness"} if 1 in which else set()) | ({"kos"} if 2 in which else set())
-    )
-    for name in ("nko", "nko_roughness", "kos"):
-        if name in needed and not (root / RUNS[name].val_site).is_dir():
+    names = ["nko", *(["nko_roughness"] if 1 in which else []), *(["kos"] if 2 in which else [])]
+    for name in names:
+        if not (root / RUNS[name].val_site).is_dir():
             raise ValueError(
                 f"{root / RUNS[name].val_site} is missing: generate the datasets first "
                 "(scripts/experiments.sh)"
             )
-    ckpts = {
-        n: trained_checkpoint(RUNS[n], root, runs_root, epochs=epochs, seed=seed,
-                              progress=progress)
-        for n in ("nko", "nko_roughness", "kos") if n in needed
-    }  # fmt: skip
+    tag = root / "tag"
+    if 2 in which and not tag.is_dir():  # before any training, not after it
+        raise ValueError(f"{tag} is missing: generate the TAG sequence first")
+    paths = {n: trained_checkpoint(RUNS[n], root, runs_root, epochs=epochs, seed=seed,
+                                   progress=progress) for n in names}  # fmt: skip
+    ckpts = {n: load_checkpoint(p) for n, p in paths.items()}  # each model built once
     written: dict[str, dict[str, Path]] = {}
     if 1 in which:
         res = {
@@ -175,9 +181,6 @@ def run_experiments(
             "labels, last epoch; test: the Sandpiper survey set.",
         )
     if 2 in which:
-        tag = root / "tag"
-        if not tag.is_dir():
-            raise ValueError(f"{tag} is missing: generate the TAG sequence first")
         res = {
             "tag/nko": _eval(ckpts["nko"], tag, "slope_roughness", samples, seed, progress),
             "tag/kos": _eval(ckpts["kos"], tag, "slope_roughness", samples, seed, progress),

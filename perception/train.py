@@ -48,6 +48,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "TrainConfig",
     "augment_batch",
+    "checkpoint_meta",
     "load_checkpoint",
     "manifest_sha256",
     "train",
@@ -336,6 +337,11 @@ def _read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         if key not in ckpt:
             raise ValueError(f"{p} is not a complete bennu-hd checkpoint (no {key!r} entry)")
     return ckpt
+
+
+def checkpoint_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A checkpoint's metadata (everything but the weights), without building the model."""
+    return {k: v for k, v in _read_checkpoint(path).items() if k not in ("model", "optimizer")}
 
 
 def _check_state(model: BICNet, state: dict[str, Tensor], path: Path) -> None:

@@ -114,3 +114,11 @@ def test_distributions_figure(tmp_path: Path) -> None:
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] > 1000
     assert main(["distributions", str(tmp_path), "--out", str(out)]) == 2  # not a dataset
+
+
+def test_building_the_parser_imports_no_torch() -> None:
+    # every bennu-hd command builds the whole parser: torch (~1 s) must wait for a command
+    code = "import sys, hd_gym.cli; hd_gym.cli.build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout  # fmt: skip
+    assert out.strip() == "False"

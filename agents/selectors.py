@@ -28,6 +28,7 @@ the observation's ``state``; ``image_size`` from the bound env's config, else th
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -90,10 +91,14 @@ def footprint_radius_m(nav_sigma_m: float, k: float = 2.0) -> float:
     return LANDER_RADIUS_M + k * float(nav_sigma_m)
 
 
+@functools.lru_cache(maxsize=64)
 def _disc(radius_px: float) -> np.ndarray:
+    """The footprint disc kernel (cached: one radius per env config; read-only)."""
     r = max(int(math.ceil(radius_px - 1e-9)), 0)
     yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-    return ((yy * yy + xx * xx) <= max(radius_px, 0.0) ** 2 + 1e-9).astype(np.uint8)
+    disc = ((yy * yy + xx * xx) <= max(radius_px, 0.0) ** 2 + 1e-9).astype(np.uint8)
+    disc.flags.writeable = False
+    return disc
 
 
 def footprint_filter(score: np.ndarray, radius_px: float, mode: str = "min") -> np.ndarray:
@@ -131,6 +136,7 @@ def _sample(img: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return top * (1 - fr) + bot * fr
 
 
+@functools.lru_cache(maxsize=64)
 def cell_centres_px(
     grid_size: int, size: int, image_size: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +152,9 @@ def cell_centres_px(
     full = np.arange(grid_size, dtype=np.float64) * cell + cell // 2
     centre = (full + 0.5) * size / s - 0.5
     rows, cols = np.meshgrid(centre, centre, indexing="ij")
-    return rows.ravel(), cols.ravel()
+    rows, cols = rows.ravel(), cols.ravel()
+    rows.flags.writeable = cols.flags.writeable = False  # cached: shared by every call
+    return rows, cols
 
 
 def _unwrap(env: Any) -> Any:
@@ -297,10 +305,11 @@ class Selector:
         if mask.size != g * g:
             raise ValueError(f"action mask has {mask.size} entries, expected {g * g}")
         score = np.asarray(self.scores(obs, index), np.float64).reshape(-1)
+        divert = self.divert_m(obs, g)
         # tie-break towards the current aim
-        score = score - 1e-9 * self.divert_m(obs, g) / max(self.obs_pixel_m(obs), 1e-12)
+        score = score - 1e-9 * divert / max(self.obs_pixel_m(obs), 1e-12)
         if not mask.any():  # nothing allowed: stay on the aim
-            return int(np.argmin(self.divert_m(obs, g)))
+            return int(np.argmin(divert))
         score = np.where(mask, score, -np.inf)
         return int(np.argmax(score))
 

@@ -517,7 +517,7 @@ def test_benchmark_on_the_real_env_gives_the_same_scenes(tmp_path) -> None:
     for recs in res.records.values():
         for r in recs:
             assert r["site"] == "sandpiper" and r["steps"] == TINY["descent_steps"]
-            assert r["truly_safe"] in (True, False, None)
+            assert r["landed_safe"] == (r["truly_safe"] is True)  # as the env scores it
     assert res.summary["oracle"]["safe_rate"] >= res.summary["nadir"]["safe_rate"]
     write_json(res, tmp_path / "r.json")
     write_markdown(res, tmp_path / "r.md")

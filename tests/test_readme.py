@@ -43,8 +43,7 @@ def _run_env_example(code: str) -> dict:
 
 
 def test_readme_env_example_runs_on_a_tiny_config() -> None:
-    code = _block(MAKE)
-    assert MAKE in code
+    code = _block(MAKE)  # fails when the README no longer makes the env this way
     _run_env_example(code.replace(MAKE, MAKE[:-1] + f", **{TINY})"))
 
 

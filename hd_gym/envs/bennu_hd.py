@@ -92,6 +92,7 @@ class BennuHDEnv(gym.Env):
             {"image": img, "safety": img, "entropy": img,
              "state": spaces.Box(low, high, (len(STATE_FIELDS),), np.float32)}
         )  # fmt: skip
+        self._state_low, self._state_high = low, high  # clip bounds of every observation
         self.action_space = self._make_action_space()
         centers = (np.arange(g) * self._cell_px + self._cell_px // 2).astype(np.int64)
         rr, cc = np.meshgrid(centers, centers, indexing="ij")
@@ -374,9 +375,8 @@ class BennuHDEnv(gym.Env):
              v.viewing_angle_deg, v.visibility_ratio, self.entropy_threshold],
             np.float64,
         )  # fmt: skip
-        sp = self.observation_space["state"]
         state[np.isnan(state)] = 0.0  # +-inf is clipped to the bounds below
-        state = np.clip(state, sp.low, sp.high).astype(np.float32)
+        state = np.clip(state, self._state_low, self._state_high).astype(np.float32)
         return {
             "image": down(np.ascontiguousarray(v.image, np.uint8))[None].copy(),
             "safety": _to_u8(safety)[None],

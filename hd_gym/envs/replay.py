@@ -419,8 +419,6 @@ class ReplaySource:
         s, m = self.config.image_size, lv.size
         c = 0.5 * (m - 1)
         half = 0.5 * (s - 1)
-        c0 = math.floor(lv.focal_px * xc / zc + c - half + 0.5)
-        r0 = math.floor(lv.focal_px * yc / zc + c - half + 0.5)
         a = lv.arrays
         u, v = lv.focal_px * xc / zc + c, lv.focal_px * yc / zc + c
         meta = {"replay_scene": sc.name, "crop_off_nadir_deg":

@@ -21,9 +21,7 @@ from agents.benchmark import (
     write_markdown,
 )
 from agents.registry import parse_agent_list
-
-TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
-            mc_samples=2, descent_steps=2)  # fmt: skip
+from hd_gym.envs.config import QUICK_CONFIG
 
 
 def main() -> None:
@@ -42,7 +40,7 @@ def main() -> None:
         env_kwargs.update(source="replay", replay_dir=str(args.replay_dir))
     agents = parse_agent_list(args.agents)
     if args.quick:
-        env_kwargs.update(TINY)
+        env_kwargs.update(QUICK_CONFIG)
         args.episodes = 1
         agents = [a for a in agents if a in ("nadir", "greedy-uncertainty", "oracle")] or agents
     res = run_benchmark(agents, site=args.site, episodes=args.episodes, seed=args.seed,

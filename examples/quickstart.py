@@ -18,9 +18,7 @@ import numpy as np
 import hd_gym  # noqa: F401 - registers BennuHD-v0
 from agents import make_agent
 from hd_gym import viz
-
-TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
-            mc_samples=2, descent_steps=2)  # fmt: skip
+from hd_gym.envs.config import QUICK_CONFIG
 
 
 def main() -> None:
@@ -32,7 +30,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny env config (for tests)")
     args = ap.parse_args()
 
-    config = dict(TINY) if args.quick else {}
+    config = dict(QUICK_CONFIG) if args.quick else {}
     steps = int(config.get("descent_steps", 3))
     env = gym.make("BennuHD-v0", render_mode="rgb_array", max_episode_steps=steps,
                    sites=(args.site,), **config)  # fmt: skip

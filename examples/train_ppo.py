@@ -17,9 +17,7 @@ from pathlib import Path
 
 from agents.benchmark import markdown, run_benchmark
 from agents.train import train_policy
-
-TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
-            mc_samples=2, descent_steps=2)  # fmt: skip
+from hd_gym.envs.config import QUICK_CONFIG
 
 
 def main() -> None:
@@ -44,7 +42,7 @@ def main() -> None:
         env_kwargs.update(source="replay", replay_dir=str(args.replay_dir))
     extra: dict = {}
     if args.quick:
-        env_kwargs.update(TINY)
+        env_kwargs.update(QUICK_CONFIG)
         args.steps, args.envs, args.eval_freq, args.eval_episodes = 16, 1, 8, 1
         args.benchmark_episodes = 1
         args.warm_start_steps = min(args.warm_start_steps, 16)

@@ -38,9 +38,9 @@ from agents.selectors import (
     footprint_filter,
     state_fields,
 )
+from hd_gym.envs.config import QUICK_CONFIG
 
-TINY = dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8,
-            mc_samples=2, descent_steps=2)  # fmt: skip
+TINY = QUICK_CONFIG
 G, S, IMG = 8, 32, 64
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from hd_gym import viz
 from hd_gym.cli import main
+from hd_gym.envs.config import QUICK_CONFIG
 
 SMALL = ["--extent", "6.4", "--resolution", "0.05"]
 
@@ -38,8 +39,7 @@ def test_terrain_command_saves_dem_and_mesh(tmp_path: Path) -> None:
     assert mesh.stat().st_size > 0
 
 
-TINY_ENV = ["image_size=64", "obs_size=32", "grid_size=8", "mc_samples=2", "descent_steps=2",
-            "extent_m=12.8", "resolution_m=0.1"]  # fmt: skip
+TINY_ENV = [f"{k}={v}" for k, v in QUICK_CONFIG.items()]
 
 
 def test_demo_flies_episodes_and_covers_every_site(tmp_path: Path) -> None:

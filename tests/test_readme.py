@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 
 from hd_gym import reference
+from hd_gym.envs.config import QUICK_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
 MAKE = 'gym.make("BennuHD-v0", render_mode="rgb_array")'
-TINY = ('dict(extent_m=12.8, resolution_m=0.1, image_size=64, obs_size=32, grid_size=8, '
-        'mc_samples=2, descent_steps=2)')  # fmt: skip
+TINY = repr(QUICK_CONFIG)
 
 
 def _block(containing: str) -> str:

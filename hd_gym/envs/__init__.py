@@ -7,9 +7,16 @@ registering imports neither torch nor pyrender. It is idempotent.
 
 from __future__ import annotations
 
-from hd_gym.envs.config import CONFIG_DOC, DEFAULT_CONFIG, make_config
+from hd_gym.envs.config import CONFIG_DOC, DEFAULT_CONFIG, QUICK_CONFIG, make_config
 
-__all__ = ["CONFIG_DOC", "DEFAULT_CONFIG", "ENV_IDS", "make_config", "register_envs"]
+__all__ = [
+    "CONFIG_DOC",
+    "DEFAULT_CONFIG",
+    "ENV_IDS",
+    "QUICK_CONFIG",
+    "make_config",
+    "register_envs",
+]
 
 ENV_IDS: dict[str, str] = {
     "BennuHD-v0": "hd_gym.envs.bennu_hd:BennuHDEnv",

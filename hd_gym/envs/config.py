@@ -15,7 +15,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CONFIG_DOC", "DEFAULT_CONFIG", "SITES", "default_gsd_schedule", "make_config"]
+__all__ = [
+    "CONFIG_DOC",
+    "DEFAULT_CONFIG",
+    "QUICK_CONFIG",
+    "SITES",
+    "default_gsd_schedule",
+    "make_config",
+]
 
 SITES: tuple[str, ...] = ("nightingale", "kingfisher", "osprey", "sandpiper")
 SOURCES = ("render", "replay")
@@ -54,6 +61,18 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "device": "cpu",
     "torch_threads": None,
     "render_mode": None,
+}
+
+# A tiny episode for examples' --quick modes and tests: a 12.8 m DEM at 10 cm, 64 px views,
+# 32 px observations, an 8 x 8 grid, 2 MC samples, 2 decisions (seconds, not minutes).
+QUICK_CONFIG: dict[str, Any] = {
+    "extent_m": 12.8,
+    "resolution_m": 0.1,
+    "image_size": 64,
+    "obs_size": 32,
+    "grid_size": 8,
+    "mc_samples": 2,
+    "descent_steps": 2,
 }
 
 CONFIG_DOC: dict[str, str] = {

@@ -24,6 +24,21 @@ __all__ = ["BennuCellScores", "BennuFeatures", "init_cell_policy", "policy_kwarg
 MAP_KEYS = ("safety", "entropy", "image")
 
 
+def _inputs(space: gym.spaces.Dict, map_keys: tuple[str, ...]) -> tuple[tuple[str, ...], int, int]:
+    """The map keys present in ``space``, their side and the state length (0: no state)."""
+    keys = tuple(k for k in map_keys if k in space.spaces)
+    if not keys:
+        raise ValueError(f"observation space has none of the maps {map_keys}")
+    n_state = int(space.spaces["state"].shape[0]) if "state" in space.spaces else 0
+    return keys, int(space.spaces[keys[0]].shape[-1]), n_state
+
+
+def _compressed_state(observations: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The state vector as ``sign(x) log1p|x|`` (altitudes in metres next to fractions)."""
+    s = observations["state"].float()
+    return torch.sign(s) * torch.log1p(s.abs())
+
+
 class BennuFeatures(BaseFeaturesExtractor):
     """CNN on the stacked maps + MLP on the state vector, concatenated.
 
@@ -42,12 +57,8 @@ class BennuFeatures(BaseFeaturesExtractor):
         channels: tuple[int, int, int] = (32, 64, 64),
         map_keys: tuple[str, ...] = MAP_KEYS,
     ) -> None:
-        keys = tuple(k for k in map_keys if k in observation_space.spaces)
-        if not keys:
-            raise ValueError(f"observation space has none of the maps {map_keys}")
-        size = int(observation_space.spaces[keys[0]].shape[-1])
-        has_state = "state" in observation_space.spaces
-        n_state = int(observation_space.spaces["state"].shape[0]) if has_state else 0
+        keys, size, n_state = _inputs(observation_space, map_keys)
+        has_state = n_state > 0
         super().__init__(observation_space, features_dim=cnn_dim + (state_dim if has_state else 0))
         self.map_keys = keys
         self.pool: nn.Module = nn.Identity()
@@ -80,9 +91,7 @@ class BennuFeatures(BaseFeaturesExtractor):
         feats = self.cnn_head(self.cnn(self.pool(maps)))
         if self.state_net is None:
             return feats
-        s = observations["state"].float()
-        s = torch.sign(s) * torch.log1p(s.abs())
-        return torch.cat([feats, self.state_net(s)], dim=1)
+        return torch.cat([feats, self.state_net(_compressed_state(observations))], dim=1)
 
 
 class BennuCellScores(BaseFeaturesExtractor):
@@ -107,14 +116,10 @@ class BennuCellScores(BaseFeaturesExtractor):
         state_dim: int = 32,
         map_keys: tuple[str, ...] = MAP_KEYS,
     ) -> None:
-        keys = tuple(k for k in map_keys if k in observation_space.spaces)
-        if not keys:
-            raise ValueError(f"observation space has none of the maps {map_keys}")
-        size = int(observation_space.spaces[keys[0]].shape[-1])
+        keys, size, n_state = _inputs(observation_space, map_keys)
         if size % grid_size:
             raise ValueError(f"grid_size {grid_size} must divide the map size {size}")
-        has_state = "state" in observation_space.spaces
-        n_state = int(observation_space.spaces["state"].shape[0]) if has_state else 0
+        has_state = n_state > 0
         g2 = grid_size * grid_size
         super().__init__(observation_space, features_dim=g2 + channels + (state_dim * has_state))
         self.map_keys = keys
@@ -147,8 +152,7 @@ class BennuCellScores(BaseFeaturesExtractor):
         h = self.trunk(torch.cat([maps, coords], dim=1))
         parts = [self.score(h).flatten(1), h.mean(dim=(2, 3))]
         if self.state_net is not None:
-            s = observations["state"].float()
-            parts.append(self.state_net(torch.sign(s) * torch.log1p(s.abs())))
+            parts.append(self.state_net(_compressed_state(observations)))
         return torch.cat(parts, dim=1)
 
 

@@ -14,21 +14,18 @@ Everything stochastic comes from ``self.np_random``; see ``docs/env.md`` for the
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Any
 
-import cv2
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from hd_gym.envs.config import make_config
+from hd_gym.envs.observation import LN2, observation_maps
 from hd_gym.envs.source import EpisodeScene, View, ViewSource
 
 __all__ = ["STATE_FIELDS", "BennuHDContinuousEnv", "BennuHDEnv"]
-
-LN2 = math.log(2.0)
 
 #: The order of the ``state`` observation vector.
 STATE_FIELDS: tuple[str, ...] = (
@@ -100,6 +97,8 @@ class BennuHDEnv(gym.Env):
         self._center_cell = (g // 2) * g + g // 2
         self._episode: EpisodeScene | None = None
         self._view: View | None = None
+        self._divert_view: View | None = None
+        self._divert: tuple[np.ndarray, np.ndarray] = (np.zeros(0, bool), np.zeros(0))
         self._level = 0
         self._budget_left = float(cfg["divert_budget_m"])
         self._done = False
@@ -173,14 +172,20 @@ class BennuHDEnv(gym.Env):
         return np.asarray(self.current_view.center_xy, np.float64)
 
     def _cell_divert(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per cell: whether its centre pixel sees the surface, and its divert distance."""
+        """Per cell: whether its centre pixel sees the surface, and its divert distance.
+
+        Computed once per view (action_masks() and step() both ask).
+        """
         v = self.current_view
+        if self._divert_view is v:
+            return self._divert
         r, c = self._centers[:, 0], self._centers[:, 1]
         seen = v.valid[r, c]
         xy = v.points[r, c, :2]
         aim = self._aim()
         d = np.hypot(xy[:, 0] - aim[0], xy[:, 1] - aim[1])  # float64 (aim is float64)
-        return seen, np.where(seen, d, np.inf)
+        self._divert_view, self._divert = v, (seen, np.where(seen, d, np.inf))
+        return self._divert
 
     def action_masks(self) -> np.ndarray:
         """bool (G*G,): cells that see the surface within the divert budget left.
@@ -363,12 +368,12 @@ class BennuHDEnv(gym.Env):
     def _obs(self) -> dict[str, np.ndarray]:
         v = self.current_view
         o = self.obs_size
-
-        def down(a: np.ndarray) -> np.ndarray:
-            return a if a.shape[0] == o else cv2.resize(a, (o, o), interpolation=cv2.INTER_AREA)
-
-        safety = down(np.asarray(v.prob_safe, np.float32)) * np.float32(255.0)
-        ent = down(np.asarray(v.entropy, np.float32)) * np.float32(255.0 / LN2)
+        if v.obs is not None and v.obs.shape[0] == o:
+            image, safety, ent = (np.ascontiguousarray(v.obs[None, :, :, k]) for k in range(3))
+        else:
+            image, safety, ent = (a[None] for a in observation_maps(v.image, v.prob_safe,
+                                                                      v.entropy, o))  # fmt: skip
+            image = image.copy()  # at o == S it is the view's own (read-only) pixels
         state = np.array(
             [v.altitude_m, v.gsd_m, self._steps_left(), self._budget_left,
              self._episode.sun_incidence_deg if self._episode else 0.0,
@@ -377,12 +382,7 @@ class BennuHDEnv(gym.Env):
         )  # fmt: skip
         state[np.isnan(state)] = 0.0  # +-inf is clipped to the bounds below
         state = np.clip(state, self._state_low, self._state_high).astype(np.float32)
-        return {
-            "image": down(np.ascontiguousarray(v.image, np.uint8))[None].copy(),
-            "safety": _to_u8(safety)[None],
-            "entropy": _to_u8(ent)[None],
-            "state": state,
-        }
+        return {"image": image, "safety": safety, "entropy": ent, "state": state}
 
     def _info(self, step_info: dict | None = None, aim: np.ndarray | None = None) -> dict:
         e = self._episode
@@ -426,14 +426,6 @@ class BennuHDContinuousEnv(BennuHDEnv):
         row = int(np.clip(np.rint(half + a[1] * 0.5 * s), 0, s - 1))
         px = self._nearest_valid_pixel((row, col))
         return px, {"action_corrected": px != (row, col), "requested_px": (row, col)}
-
-
-def _to_u8(a: np.ndarray) -> np.ndarray:
-    """Round a float map already scaled to 0..255 into uint8 (NaN -> 0), clipping."""
-    out = np.rint(a, out=a) if a.flags.writeable else np.rint(a)
-    np.clip(out, 0.0, 255.0, out=out)
-    out[np.isnan(out)] = 0.0  # np.nan_to_num costs 5x more on these small maps
-    return out.astype(np.uint8)
 
 
 def _as_index(action: Any, n: int) -> int:

@@ -39,6 +39,10 @@ class View:
     viewing_angle_deg: float
     visibility_ratio: float  # fraction of pixels that are lit surface
     meta: dict = field(default_factory=dict)
+    # (O, O, 3) uint8 observation maps (image, safety, entropy) exactly as
+    # hd_gym.envs.observation.observation_maps makes them, when the source has them ready
+    # (the replay store's tables); None: the env computes them from the maps above
+    obs: np.ndarray | None = None
 
 
 @dataclass

@@ -3,7 +3,8 @@
     python bench/bench_replay.py [--store DIR] [--seconds 3] [--repeats 5]
 
 Without ``--store`` a store of the env defaults (51.2 m at 5 cm, 256 px views, 3 levels,
-T = 8) with one scene per site is precomputed into ``bench/.replay_store`` first (minutes, once).
+T = 8) with one scene per site is precomputed into ``bench/.replay_store/<format>``
+first (minutes, once).
 Full episodes run through ``gym.make("BennuHD-v0")`` with ``source="replay"`` and random
 actions, every descent step included; the figure is env steps per second, median of the
 repeats. RSS is read from /proc/self/status after the runs (VmRSS now, VmHWM peak).
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-STORE = Path(__file__).resolve().parent / ".replay_store"
+STORE_DIR = Path(__file__).resolve().parent / ".replay_store"  # one store per format
 
 
 def rss_mb() -> tuple[float, float]:
@@ -98,23 +99,24 @@ def main() -> None:
 
     store = args.store
     if store is None:
-        from hd_gym.envs.precompute import precompute
+        from hd_gym.envs.precompute import FORMAT, precompute
 
-        store = STORE
+        store = STORE_DIR / FORMAT
         precompute(store, sites=["nightingale", "kingfisher", "osprey", "sandpiper"],
                    scenes_per_site=1, seed=0, config=make_config())  # fmt: skip
     import json
 
     manifest = json.loads((store / "manifest.json").read_text())
     c = manifest["config"]
-    config = make_config(image_size=c["image_size"], descent_steps=c["descent_steps"],
+    config = make_config(image_size=c["image_size"], obs_size=c["obs_size"],
+                         descent_steps=c["descent_steps"],
                          gsd_schedule=tuple(c["gsd_schedule"]), hazard_mode=c["hazard_mode"],
                          camera=c["camera"], renderer=c["renderer"], extent_m=c["extent_m"],
                          resolution_m=c["resolution_m"], start_jitter_m=c["start_jitter_m"],
                          divert_budget_m=c["divert_budget_m"], mc_samples=c["mc_samples"],
                          sun_incidence_deg=tuple(c["sun_incidence_deg"]),
                          sites=tuple(manifest["arguments"]["sites"]))  # fmt: skip
-    size_mb = sum(p.stat().st_size for p in (store / "scenes").rglob("*.npy")) / 2**20
+    size_mb = sum(p.stat().st_size for p in (store / "scenes").rglob("*") if p.is_file()) / 2**20
     print(
         f"store {store}: {manifest['scene_count']} scenes, {size_mb:.0f} MiB, "
         f"S = {c['image_size']}, D = {c['descent_steps']}"

@@ -32,6 +32,12 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def _arrays(store: Path, name: str) -> dict[str, np.ndarray]:
+    """Every stored array of a scene, read the way a user inspects one."""
+    with np.load(store / "scenes" / name / pc.ARRAYS_FILE) as z:
+        return {k: z[k] for k in z.files}
+
+
 def _files(root: Path) -> list[Path]:
     return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
 
@@ -45,18 +51,30 @@ def _same_tree(a: Path, b: Path) -> bool:
 
 
 def test_store_layout_and_manifest(store: Path) -> None:
+    from hd_gym.files import npz_layout
+
     m = json.loads((store / "manifest.json").read_text())
-    assert m["format"] == "bennu-hd-replay-1" and m["complete"] and m["scene_count"] == 2
+    assert m["format"] == "bennu-hd-replay-2" and m["complete"] and m["scene_count"] == 2
     c = m["config"]
     assert c["image_size"] == 64 and c["descent_steps"] == 2 and c["mc_samples"] == 2
+    assert c["obs_size"] == 64
     assert len(c["checkpoint_sha256"]) == 64 and c["entropy_threshold"] > 0
     assert [s["name"] for s in m["scenes"]] == ["sandpiper-0000", "sandpiper-0001"]
     meta = json.loads((store / "scenes/sandpiper-0000/scene.json").read_text())
+    arrays = _arrays(store, "sandpiper-0000")
+    assert {"safe", "elevation"} <= set(arrays)
     for k, lv in enumerate(meta["levels"]):
         size = lv["size"]
         assert size % 32 == 0 and size >= 64
-        pts = np.load(store / f"scenes/sandpiper-0000/level{k}/points.npy", mmap_mode="r")
+        pts = arrays[f"level{k}/points"]
         assert pts.shape == (size, size, 3) and pts.dtype == np.float32
+        # obs_size = image_size: the tables are the uint8 maps themselves (one phase)
+        obs = arrays[f"level{k}/obs"]
+        assert obs.shape == (1, 1, size, size, 3) and obs.dtype == np.uint8
+        np.testing.assert_array_equal(obs[0, 0, :, :, 0], arrays[f"level{k}/image"])
+    # one file, every array's data page-aligned for the single memory map
+    layout = npz_layout(store / "scenes/sandpiper-0000" / pc.ARRAYS_FILE)
+    assert set(layout) == set(arrays) and all(off % 4096 == 0 for off, _, _ in layout.values())
     assert not list((store / "scenes").glob(".tmp-*"))
 
 
@@ -70,10 +88,10 @@ def test_round_trip_views_are_slices_of_the_store(store: Path) -> None:
         v = src.view(level, centre, rng)
         r0, c0 = v.meta["crop_origin_rc"]
         assert not v.meta["padded"] and v.level == level
-        d = store / "scenes" / name / f"level{level}"
+        stored = _arrays(store, name)
         for field in ("image", "prob_safe", "entropy", "mutual_info", "label", "points",
                       "valid"):  # fmt: skip
-            full = np.load(d / f"{field}.npy")
+            full = stored[f"level{level}/{field}"]
             got = getattr(v, field)
             assert got.shape[:2] == (64, 64) and got.dtype == full.dtype
             np.testing.assert_array_equal(got, full[r0 : r0 + 64, c0 : c0 + 64])
@@ -81,9 +99,9 @@ def test_round_trip_views_are_slices_of_the_store(store: Path) -> None:
         # the centre pixel sees the ground below the requested centre
         err = np.linalg.norm(v.points[32, 32, :2] - centre)
         assert err <= 1.5 * v.gsd_m
-        unseen = ~np.load(d / "valid.npy")  # visibility ratio from the summed-area table
+        unseen = ~stored[f"level{level}/valid"]  # visibility ratio from the summed-area table
         assert 0.0 <= v.visibility_ratio <= 1.0 - unseen[r0 : r0 + 64, c0 : c0 + 64].mean() + 1e-9
-    safe = np.load(store / "scenes" / name / "safe.npy")
+    safe = _arrays(store, name)["safe"]
     meta = json.loads((store / "scenes" / name / "scene.json").read_text())
     x0, y0, res = (meta["dem"][k] for k in ("x0", "y0", "resolution"))
     i, j = 40, 70
@@ -104,7 +122,7 @@ def test_crop_padding_at_the_border(store: Path) -> None:
     assert edge.meta["padded"]
     r0, c0 = edge.meta["crop_origin_rc"]
     name = src.episode.meta["replay_scene"]
-    full = np.load(store / "scenes" / name / "level0" / "label.npy")
+    full = _arrays(store, name)["level0/label"]
     m = full.shape[0]
     inside = m - c0
     assert 0 < inside < 64
@@ -128,6 +146,48 @@ def test_env_runs_full_episodes_on_replay(store: Path) -> None:
         assert "truly_safe" in info
         env.reset()
     env.close()
+
+
+def test_stored_observations_equal_the_env_computing_them(tmp_path: Path) -> None:
+    """Observation tables (f = 4) give bit-identical observations to area-averaging each view."""
+    from hd_gym.envs.bennu_hd import BennuHDEnv
+    from hd_gym.envs.observation import observation_maps
+
+    cfg = tiny(obs_size=16)
+    out = tmp_path / "store"
+    pc.precompute(out, sites=[SITE], scenes_per_site=1, seed=5, config=cfg, progress=False)
+    src = ReplaySource(out, config=cfg)
+    assert src.precomputed_obs
+    rng = np.random.default_rng(0)
+    src.new_scene(rng)
+    for level, centre in ((0, (0.0, 0.0)), (1, (1.5, -2.0)), (0, (6.0, 0.0)), (1, (60.0, 0))):
+        v = src.view(level, np.array(centre), rng)  # inside, half off and wholly off the view
+        want = np.stack(observation_maps(v.image, v.prob_safe, v.entropy, 16), axis=-1)
+        np.testing.assert_array_equal(v.obs, want, err_msg=f"level {level} centre {centre}")
+    assert v.meta["padded"]
+    runs = []
+    for precomputed in (True, False):
+        env = BennuHDEnv({**cfg, "source": "replay", "replay_dir": str(out)})
+        env.source.precomputed_obs = precomputed  # False: the env area-averages every view
+        env.action_space.seed(1)
+        seq = [env.reset(seed=2)[0]]
+        for _ in range(8):
+            obs, _, term, _, _ = env.step(env.action_space.sample())
+            seq.append(obs)
+            if term:
+                seq.append(env.reset()[0])
+        assert (env.current_view.obs is not None) == precomputed
+        runs.append(seq)
+        env.close()
+    for a, b in zip(*runs, strict=True):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+            assert a[key].flags.writeable and a[key].flags.c_contiguous
+    # another observation size than the store's: served, computed per step
+    other = ReplaySource(out, config=tiny(obs_size=32))
+    assert not other.precomputed_obs
+    other.new_scene(rng)
+    assert other.view(0, np.zeros(2), rng).obs is None
 
 
 # ------------------------------------------------------------------- errors and resume
@@ -178,11 +238,11 @@ def test_config_mismatch_is_refused(store: Path, tmp_path: Path) -> None:
 def test_unreadable_scene_is_skipped_with_a_warning(store: Path, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(store, copy)
-    victim = copy / "scenes/sandpiper-0001/level1/prob_safe.npy"
-    victim.write_bytes(victim.read_bytes()[:1000])  # truncated
+    victim = copy / "scenes/sandpiper-0001" / pc.ARRAYS_FILE
+    victim.write_bytes(victim.read_bytes()[:100_000])  # truncated
     with pytest.warns(ReplayWarning, match="sandpiper-0001"):
         src = ReplaySource(copy, config=tiny())
-    assert src.skipped_scenes == 1 and "truncated" in src.skipped["sandpiper-0001"]
+    assert src.skipped_scenes == 1 and "arrays.npz: unreadable" in src.skipped["sandpiper-0001"]
     rng = np.random.default_rng(0)
     assert {src.new_scene(rng).meta["replay_scene"] for _ in range(10)} == {"sandpiper-0000"}
     import gymnasium as gym
@@ -205,9 +265,10 @@ def test_resume_redoes_only_missing_scenes(store: Path, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(store, copy)
     shutil.rmtree(copy / "scenes/sandpiper-0001")
-    kept = copy / "scenes/sandpiper-0000/level0/image.npy"
+    kept = copy / "scenes/sandpiper-0000" / pc.ARRAYS_FILE
     stamp = kept.stat().st_mtime_ns
-    (copy / "scenes/.tmp-sandpiper-0001/level0").mkdir(parents=True)  # a half-written scene
+    (copy / "scenes/.tmp-sandpiper-0001").mkdir(parents=True)  # a half-written scene
+    (copy / "scenes/.tmp-sandpiper-0001" / pc.ARRAYS_FILE).write_bytes(b"PK")
     pc.precompute(copy, sites=[SITE], scenes_per_site=2, seed=3, config=tiny(), progress=False)
     assert kept.stat().st_mtime_ns == stamp
     assert _same_tree(copy, store)  # bit-identical, manifest included

@@ -12,15 +12,23 @@ Layout of a store directory::
     manifest.json                       format, config, arguments, scene list, completeness
     scenes/<site>-<NNNN>/scene.json     the scene's draw, DEM geometry and level cameras;
                                         written last (the directory is renamed into place)
-    scenes/<site>-<NNNN>/safe.npy       (H, W) uint8 ALHAT map of the hazard mode at DEM
+    scenes/<site>-<NNNN>/arrays.npz     every array of the scene, uncompressed and aligned
+                                        so that one memory map serves them all:
+        safe                            (H, W) uint8 ALHAT map of the hazard mode at DEM
                                         resolution: 1 safe, 0 unsafe, 255 invalid cell
-    scenes/<site>-<NNNN>/elevation.npy  (H, W) float32 DEM heights (for the crop centre)
-    scenes/<site>-<NNNN>/level<k>/      image u8, prob_safe / entropy / mutual_info float32,
-                                        label u8, points float32 (M, M, 3), valid bool and
-                                        lit_sum int32 (M+1, M+1), the summed-area table of
-                                        the sunlit pixels (visibility ratio of any crop)
+        elevation                       (H, W) float32 DEM heights (for the crop centre)
+        level<k>/image, label           (M, M) uint8 level view and its per-pixel labels
+        level<k>/prob_safe, entropy,    (M, M) float32 BICNet MC-dropout maps
+                 mutual_info
+        level<k>/points, valid          (M, M, 3) float32 surface points, (M, M) bool
+        level<k>/lit_sum                (M+1, M+1) int32 summed-area table of the sunlit
+                                        pixels (visibility ratio of any crop)
+        level<k>/obs                    (f, f, Q, Q, 3) uint8 observation blocks of every
+                                        crop offset (:func:`hd_gym.envs.observation.
+                                        phase_tables`, f = image_size / obs_size); absent
+                                        when obs_size does not divide image_size
 
-Every array is an uncompressed ``.npy`` so the reader memory-maps it. A scene is written into
+``np.load(".../arrays.npz")`` reads a scene for inspection. A scene is written into
 ``scenes/.tmp-<name>`` and renamed into place, so a scene directory is complete or absent; an
 interrupted run resumes with the scenes it lacks. Scene ``i`` of ``site`` draws everything
 from ``SeedSequence([seed, crc32(site), i])``, so the same arguments give bit-identical files.
@@ -46,9 +54,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from hd_gym.files import json_bytes, write_atomic
+from hd_gym.envs.observation import phase_tables
+from hd_gym.files import json_bytes, write_atomic, write_npz_aligned
 
 __all__ = [
+    "ARRAYS_FILE",
     "FORMAT",
     "LevelCamera",
     "ReplayConfig",
@@ -64,10 +74,10 @@ __all__ = [
     "scene_name",
 ]
 
-FORMAT = "bennu-hd-replay-1"
-LEVEL_FILES = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid",
-               "lit_sum")  # fmt: skip
-SCENE_FILES = ("safe", "elevation")
+FORMAT = "bennu-hd-replay-2"
+ARRAYS_FILE = "arrays.npz"
+LEVEL_ARRAYS = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid",
+                "lit_sum")  # fmt: skip
 EDGE_MARGIN_PX = 4  # extra pixels around the reachable views (rounding)
 
 
@@ -118,6 +128,7 @@ class ReplayConfig:
     """The env settings that decide a replay store's content (and must match the env's)."""
 
     image_size: int = 256
+    obs_size: int = 64
     gsd_schedule: tuple[float, ...] = field(default_factory=lambda: default_gsd_schedule(3))
     hazard_mode: str = "slope_roughness"
     camera: str = "samcam"
@@ -136,6 +147,9 @@ class ReplayConfig:
         if not self.gsd_schedule or not all(math.isfinite(g) and g > 0
                                             for g in self.gsd_schedule):  # fmt: skip
             raise ValueError(f"gsd_schedule must be positive GSDs, got {self.gsd_schedule}")
+        if int(self.obs_size) != self.obs_size or not 1 <= self.obs_size <= self.image_size:
+            raise ValueError(f"obs_size must be an integer in 1..image_size={self.image_size}, "
+                             f"got {self.obs_size}")  # fmt: skip
         if int(self.mc_samples) != self.mc_samples or self.mc_samples < 1:
             raise ValueError(f"mc_samples must be a positive integer, got {self.mc_samples}")
         for name in ("extent_m", "resolution_m"):
@@ -160,15 +174,16 @@ class ReplayConfig:
         elif steps is not None and int(steps) != len(sched):
             raise ValueError(f"gsd_schedule has {len(sched)} levels but descent_steps={steps}")
         vals: dict[str, Any] = {}
-        for f in ("image_size", "hazard_mode", "camera", "renderer", "extent_m", "resolution_m",
-                  "start_jitter_m", "divert_budget_m", "sun_incidence_deg", "mc_samples",
-                  "checkpoint"):  # fmt: skip
+        for f in ("image_size", "obs_size", "hazard_mode", "camera", "renderer", "extent_m",
+                  "resolution_m", "start_jitter_m", "divert_budget_m", "sun_incidence_deg",
+                  "mc_samples", "checkpoint"):  # fmt: skip
             vals[f] = overrides.pop(f) if f in overrides else _get(config, f, getattr(d, f))
         if overrides:
             raise TypeError(f"unknown replay settings {sorted(overrides)}")
         ckpt = vals["checkpoint"]
         return cls(
             image_size=int(vals["image_size"]),
+            obs_size=int(vals["obs_size"]),
             gsd_schedule=tuple(float(g) for g in sched),
             hazard_mode=str(vals["hazard_mode"]),
             camera=str(vals["camera"]).strip().lower(),
@@ -186,6 +201,11 @@ class ReplayConfig:
     def descent_steps(self) -> int:
         """Number of descent levels D."""
         return len(self.gsd_schedule)
+
+    @property
+    def obs_factor(self) -> int | None:
+        """``image_size / obs_size`` when it is an integer (observation tables are stored)."""
+        return self.image_size // self.obs_size if self.image_size % self.obs_size == 0 else None
 
     @property
     def reach_m(self) -> float:
@@ -337,8 +357,7 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     safe = np.where(hz.valid, hz.safe.astype(np.uint8), np.uint8(255)).astype(np.uint8)
-    np.save(tmp / "safe.npy", safe)
-    np.save(tmp / "elevation.npy", scene.dem.elevation.astype(np.float32))
+    packed = {"safe": safe, "elevation": scene.dem.elevation.astype(np.float32)}
     levels = []
     for k, gsd in enumerate(cfg.gsd_schedule):
         m = level_size(cfg, k, dx, dy, scene.dem.elevation, z0, base.focal_px)
@@ -365,16 +384,17 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
             "valid": valid,
             "lit_sum": lit_sum,
         }
-        d = tmp / f"level{k}"
-        d.mkdir()
-        for name in LEVEL_FILES:
-            np.save(d / f"{name}.npy", np.ascontiguousarray(arrays[name]))
+        if cfg.obs_factor is not None:
+            arrays["obs"] = phase_tables(arrays["image"], arrays["prob_safe"], arrays["entropy"],
+                                         cfg.obs_factor)  # fmt: skip
+        packed.update({f"level{k}/{name}": a for name, a in arrays.items()})
         lc = LevelCamera(k, float(gsd), m, float(cam_m.focal_px),
                          tuple(float(v) for v in pose.position),
                          tuple(tuple(float(v) for v in row) for row in pose.rotation))  # fmt: skip
         levels.append({**lc.to_dict(), "frame_gsd_m": frame.gsd_m,
                        "imaging_depth_m": frame.imaging_depth_m,
                        "visibility_ratio": frame.visibility_ratio, "gain": frame.gain})  # fmt: skip
+    write_npz_aligned(tmp / ARRAYS_FILE, packed)
     d = scene.dem
     meta = {
         "format": FORMAT,
@@ -530,6 +550,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=8, help="scenes per site")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=256, help="env view side S in px")
+    p.add_argument(
+        "--obs-size",
+        type=int,
+        default=64,
+        help="env observation side O (observation tables need S / O integer)",
+    )
     p.add_argument("--descent-steps", type=int, default=3, help="descent levels D")
     p.add_argument(
         "--hazard-mode", default="slope_roughness", choices=("slope_roughness", "roughness_only")
@@ -560,6 +586,7 @@ def main(args: argparse.Namespace) -> int:
 
     config = make_config(
         image_size=args.image_size,
+        obs_size=args.obs_size,
         descent_steps=args.descent_steps,
         hazard_mode=args.hazard_mode,
         checkpoint=args.checkpoint,

@@ -5,8 +5,9 @@ level, one wide nadir *level view* (image, BICNet maps, labels, surface points) 
 that level's altitude above the DEM centre. :class:`ReplaySource` serves the view at level
 ``k`` centred on ``center_xy`` as the ``S x S`` crop of the level view around the pixel where
 the surface point below ``center_xy`` appears, padded with invalid pixels where the crop leaves
-the level view. Every array is a memory map; a view's arrays are read-only slices of them (no
-copy unless padded), so a step costs microseconds. Only the current scene's files are mapped.
+the level view. A scene is one file mapped once; a view's arrays are read-only slices of it
+(no copy unless padded), and its observation maps come from the stored phase tables
+(:mod:`hd_gym.envs.observation`), so a step reads a few kilobytes.
 
 The approximation (see ``docs/replay.md``): an off-centre crop sees the ground slightly
 obliquely, from a camera above the DEM centre rather than above ``center_xy``, and BICNet saw
@@ -27,27 +28,31 @@ from typing import Any
 
 import numpy as np
 
+from hd_gym.envs.observation import OBS_PAD, crop_observation, crop_window, pad_observation
 from hd_gym.envs.precompute import (
+    ARRAYS_FILE,
     FORMAT,
-    LEVEL_FILES,
+    LEVEL_ARRAYS,
     ReplayConfig,
     checkpoint_sha256,
 )
 from hd_gym.envs.source import EpisodeScene, View
+from hd_gym.files import npz_layout
 
 __all__ = ["LN2", "ReplaySource", "ReplayWarning", "crop_window"]
 
 LN2 = math.log(2.0)
 # what a pixel outside the level view holds
-PAD = {"image": 0, "prob_safe": 0.0, "entropy": LN2, "mutual_info": 0.0, "label": 255,
-       "points": np.nan, "valid": False}  # fmt: skip
+PAD = {"image": OBS_PAD[0], "prob_safe": OBS_PAD[1], "entropy": OBS_PAD[2], "mutual_info": 0.0,
+       "label": 255, "points": np.nan, "valid": False}  # fmt: skip
 CACHE_MB = 256.0  # scenes kept mapped (by file size): switching to one costs nothing
 _VIEW_ARRAYS = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid")
 # the settings that must equal the store's (the reach may be smaller than the store's)
 _MATCH = ("image_size", "descent_steps", "hazard_mode", "camera", "renderer", "extent_m",
           "resolution_m", "mc_samples", "sun_incidence_deg")  # fmt: skip
-_CLI_FLAG = {"image_size": "--image-size", "descent_steps": "--descent-steps",
-             "hazard_mode": "--hazard-mode", "mc_samples": "--mc-samples",
+_CLI_FLAG = {"image_size": "--image-size", "obs_size": "--obs-size",
+             "descent_steps": "--descent-steps", "hazard_mode": "--hazard-mode",
+             "mc_samples": "--mc-samples",
              "extent_m": "--extent", "resolution_m": "--resolution", "camera": "--camera",
              "renderer": "--renderer", "start_jitter_m": "--start-jitter",
              "divert_budget_m": "--divert-budget"}  # fmt: skip
@@ -57,40 +62,17 @@ class ReplayWarning(UserWarning):
     """A stored scene could not be read and is skipped."""
 
 
-def _dtypes(m: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+def _dtypes(m: int, factor: int | None) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Shape and dtype of each stored array of an M x M level view (``factor``: obs tables)."""
     f32, u8 = np.dtype(np.float32), np.dtype(np.uint8)
-    return {"image": ((m, m), u8), "prob_safe": ((m, m), f32), "entropy": ((m, m), f32),
-            "mutual_info": ((m, m), f32), "label": ((m, m), u8), "points": ((m, m, 3), f32),
-            "valid": ((m, m), np.dtype(bool)),
-            "lit_sum": ((m + 1, m + 1), np.dtype(np.int32))}  # fmt: skip
-
-
-def _check_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype) -> int:
-    """The data offset of ``path``; ValueError unless it is a whole C-order .npy of ``shape``
-    and ``dtype``."""
-    try:
-        with open(path, "rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            if version == (1, 0):
-                got_shape, fortran, got_dtype = np.lib.format.read_array_header_1_0(fh)
-            else:
-                got_shape, fortran, got_dtype = np.lib.format.read_array_header_2_0(fh)
-            offset = fh.tell()
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path.name}: unreadable ({exc})") from exc
-    if tuple(got_shape) != tuple(shape) or got_dtype != dtype or fortran:
-        raise ValueError(f"{path.name}: {got_dtype}{tuple(got_shape)}, expected {dtype}{shape}")
-    need = offset + int(np.prod(shape)) * dtype.itemsize
-    if path.stat().st_size != need:
-        raise ValueError(f"{path.name}: {path.stat().st_size} bytes, expected {need} (truncated)")
-    return offset
-
-
-def crop_window(start: int, size: int, total: int) -> tuple[int, int, int, int]:
-    """Source ``[a, b)`` in ``[0, total)`` and destination ``[c, d)`` in ``[0, size)`` of a crop
-    of ``size`` starting at ``start`` (possibly negative or past the end); empty if ``a >= b``."""
-    a, b = max(start, 0), min(start + size, total)
-    return a, b, a - start, b - start
+    out = {"image": ((m, m), u8), "prob_safe": ((m, m), f32), "entropy": ((m, m), f32),
+           "mutual_info": ((m, m), f32), "label": ((m, m), u8), "points": ((m, m, 3), f32),
+           "valid": ((m, m), np.dtype(bool)),
+           "lit_sum": ((m + 1, m + 1), np.dtype(np.int32))}  # fmt: skip
+    if factor is not None:
+        q = -(-(m + factor - 1) // factor)
+        out["obs"] = ((factor, factor, q, q, 3), u8)
+    return out
 
 
 def _crop(a: dict[str, np.ndarray], r0: int, c0: int, s: int) -> tuple[dict, bool]:
@@ -114,6 +96,7 @@ def _crop(a: dict[str, np.ndarray], r0: int, c0: int, s: int) -> tuple[dict, boo
 @dataclass(eq=False)
 class _Level:
     arrays: dict[str, np.ndarray]
+    obs: np.ndarray | None  # phase tables (f, f, Q, Q, 3) uint8, when served
     size: int
     gsd_m: float
     focal_px: float
@@ -134,25 +117,13 @@ class _Scene:
     center_z: float
 
 
-@dataclass(frozen=True)
-class _Npy:
-    """Where an array lives: a .npy file, the data offset, shape and dtype (from its header)."""
-
-    path: Path
-    offset: int
-    shape: tuple[int, ...]
-    dtype: np.dtype
-
-    def map(self) -> np.ndarray:
-        """A read-only array over a memory map of the file (what np.load(mmap_mode="r") gives,
-        without re-parsing the header)."""
-        fd = os.open(self.path, os.O_RDONLY)
-        try:
-            mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
-        finally:
-            os.close(fd)
-        count = int(np.prod(self.shape))
-        return np.frombuffer(mm, self.dtype, count, self.offset).reshape(self.shape)
+def _map(path: Path) -> mmap.mmap:
+    """A read-only memory map of the whole file."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        return mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+    finally:
+        os.close(fd)
 
 
 class ReplaySource:
@@ -206,10 +177,19 @@ class ReplaySource:
         stored = self.manifest["config"]
         self._check_config(stored, sites)
         self.entropy_threshold = float(stored["entropy_threshold"])
+        stored_cfg = ReplayConfig.from_config(stored)
+        self._factor = stored_cfg.obs_factor  # the store's observation tables, if any
+        #: Whether views carry their observation maps from the store's tables (the env's
+        #: obs_size is the store's and divides image_size); else the env area-averages the
+        #: view's maps every step (same result, slower).
+        self.precomputed_obs = (self._factor is not None and not self.rescale
+                                and self.config.obs_size == stored_cfg.obs_size)  # fmt: skip
+        self._obs_size = self.config.obs_size
+        self._obs_pad = pad_observation(self._factor or 1, OBS_PAD)
         self.skipped: dict[str, str] = {}
         self.cache_bytes = int(cache_mb * 2**20)
         self._cache: OrderedDict[str, _Scene] = OrderedDict()
-        self._layout: dict[str, tuple[dict, dict[str, _Npy]]] = {}
+        self._layout: dict[str, tuple[dict, dict[str, tuple[int, tuple, np.dtype]]]] = {}
         self._bytes: dict[str, int] = {}
         self._rows: list[dict] = []
         for row in rows:
@@ -295,49 +275,57 @@ class ReplaySource:
         return self.root / "scenes" / name
 
     def _check_scene(self, row: dict) -> str | None:
-        """None if every file of the scene is there with the right header, else the reason.
+        """None if the scene's file holds every array with the right shape, else the reason.
 
-        Records the files' layout, so mapping the scene later needs no header parsing.
+        Records where each array lies, so mapping the scene later needs no header parsing.
         """
         d = self._scene_dir(row["name"])
         try:
             meta = json.loads((d / "scene.json").read_text())
+            layout = npz_layout(d / ARRAYS_FILE)
             h, w = meta["dem"]["shape"]
-            layout: dict[str, _Npy] = {}
-            for name, dt in (("safe", np.uint8), ("elevation", np.float32)):
-                path = d / f"{name}.npy"
-                layout[name] = _Npy(path, _check_npy(path, (h, w), np.dtype(dt)), (h, w),
-                                    np.dtype(dt))  # fmt: skip
+            want = {"safe": ((h, w), np.dtype(np.uint8)),
+                    "elevation": ((h, w), np.dtype(np.float32))}  # fmt: skip
             if len(meta["levels"]) != self.config.descent_steps:
                 return f"{len(meta['levels'])} levels, expected {self.config.descent_steps}"
             for k, lv in enumerate(meta["levels"]):
                 m = int(lv["size"])
                 if m < self.config.image_size:
                     return f"level {k} is {m} px, smaller than a view"
-                for name, (shape, dt) in _dtypes(m).items():
-                    path = d / f"level{k}" / f"{name}.npy"
-                    layout[f"{k}/{name}"] = _Npy(path, _check_npy(path, shape, dt), shape, dt)
+                want.update({f"level{k}/{n}": v for n, v in _dtypes(m, self._factor).items()})
         except (OSError, ValueError, KeyError, TypeError) as exc:
             return f"{type(exc).__name__}: {exc}"
+        for name, (shape, dtype) in want.items():
+            if name not in layout:
+                return f"{ARRAYS_FILE} lacks {name}"
+            _, got_shape, got_dtype = layout[name]
+            if got_shape != tuple(shape) or got_dtype != dtype:
+                return f"{ARRAYS_FILE}: {name} is {got_dtype}{got_shape}, expected {dtype}{shape}"
         self._layout[row["name"]] = (meta, layout)
-        self._bytes[row["name"]] = sum(int(np.prod(f.shape)) * f.dtype.itemsize
-                                       for f in layout.values())  # fmt: skip
+        self._bytes[row["name"]] = (d / ARRAYS_FILE).stat().st_size
         return None
 
     # ---------------------------------------------------------------- loading
 
     def _load(self, row: dict) -> _Scene:
         meta, layout = self._layout[row["name"]]
+        mm = _map(self._scene_dir(row["name"]) / ARRAYS_FILE)
+
+        def arr(name: str) -> np.ndarray:
+            offset, shape, dtype = layout[name]
+            return np.frombuffer(mm, dtype, math.prod(shape), offset).reshape(shape)
+
         levels = []
         for k, lv in enumerate(meta["levels"]):
-            arrays = {n: layout[f"{k}/{n}"].map() for n in LEVEL_FILES}
-            levels.append(_Level(arrays, int(lv["size"]), float(lv["gsd_m"]),
+            arrays = {n: arr(f"level{k}/{n}") for n in LEVEL_ARRAYS}
+            obs = arr(f"level{k}/obs") if self.precomputed_obs else None
+            levels.append(_Level(arrays, obs, int(lv["size"]), float(lv["gsd_m"]),
                                  float(lv["focal_px"]), tuple(lv["position"]),
                                  tuple(tuple(r) for r in lv["rotation"])))  # fmt: skip
         dem = meta["dem"]
-        return _Scene(row["name"], meta, levels, layout["safe"].map(),
-                      layout["elevation"].map(), float(dem["x0"]), float(dem["y0"]),
-                      float(dem["resolution"]), float(meta["center_z"]))  # fmt: skip
+        return _Scene(row["name"], meta, levels, arr("safe"), arr("elevation"),
+                      float(dem["x0"]), float(dem["y0"]), float(dem["resolution"]),
+                      float(meta["center_z"]))  # fmt: skip
 
     def _get(self, row: dict) -> _Scene:
         """The mapped scene of ``row``, from the cache of recently used scenes."""
@@ -421,6 +409,7 @@ class ReplaySource:
         half = 0.5 * (s - 1)
         a = lv.arrays
         u, v = lv.focal_px * xc / zc + c, lv.focal_px * yc / zc + c
+        obs = None
         meta = {"replay_scene": sc.name, "crop_off_nadir_deg":
                 math.degrees(math.atan2(math.hypot(xc, yc), zc))}  # fmt: skip
         ratio = lv.gsd_m * lv.focal_px / zc  # live GSD over the level view's GSD at the centre
@@ -434,6 +423,8 @@ class ReplaySource:
             out, padded = _crop(a, r0, c0, s)
             win, gsd, alt = (r0, c0, s), zc / lv.focal_px, zc
             meta.update(crop_origin_rc=(r0, c0), padded=padded)
+            if lv.obs is not None:
+                obs = crop_observation(lv.obs, r0, c0, self._obs_size, self._obs_pad)
         r0, c0, w = win
         ls = a["lit_sum"]
         ra, rb = min(max(r0, 0), m), min(max(r0 + w, 0), m)
@@ -444,7 +435,7 @@ class ReplaySource:
             mutual_info=out["mutual_info"], label=out["label"], points=out["points"],
             valid=out["valid"], center_xy=np.array([x, y]), level=int(level),
             gsd_m=gsd, altitude_m=alt, viewing_angle_deg=0.0,
-            visibility_ratio=min(lit / (w * w), 1.0), meta=meta,
+            visibility_ratio=min(lit / (w * w), 1.0), meta=meta, obs=obs,
         )  # fmt: skip
 
     @staticmethod

@@ -13,6 +13,7 @@ repeats. RSS is read from /proc/self/status after the runs (VmRSS now, VmHWM pea
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import statistics
 import sys
@@ -102,8 +103,15 @@ def main() -> None:
         from hd_gym.envs.precompute import FORMAT, precompute
 
         store = STORE_DIR / FORMAT
-        precompute(store, sites=["nightingale", "kingfisher", "osprey", "sandpiper"],
-                   scenes_per_site=1, seed=0, config=make_config())  # fmt: skip
+        # in another process, so that torch and the renderer do not count in this one's RSS
+        ctx = multiprocessing.get_context("spawn")
+        job = ctx.Process(target=precompute, args=(store,),
+                          kwargs=dict(sites=["nightingale", "kingfisher", "osprey", "sandpiper"],
+                                      scenes_per_site=1, seed=0, config=make_config()))  # fmt: skip
+        job.start()
+        job.join()
+        if job.exitcode != 0:
+            sys.exit(f"precomputing the benchmark store {store} failed (exit {job.exitcode})")
     import json
 
     manifest = json.loads((store / "manifest.json").read_text())

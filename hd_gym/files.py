@@ -89,45 +89,33 @@ _LOCAL_HEADER = 30  # bytes of a zip local file header before the name and the e
 _PAD_FIELD_ID = 0xD935  # zip extra field used for alignment padding (as Android's zipalign)
 
 
-def write_npz_aligned(
-    path: str | os.PathLike[str], arrays: dict[str, np.ndarray], align: int = 4096
-) -> Path:
-    """Write ``arrays`` atomically as an uncompressed npz whose array data start on multiples
-    of ``align`` bytes, so that one memory map of the file serves every array.
+def npz_aligned_bytes(arrays: dict[str, np.ndarray], align: int = 4096) -> bytes:
+    """An uncompressed npz whose array data start on multiples of ``align`` bytes, so that one
+    memory map of the file serves every array.
 
-    ``np.load(path)`` reads it like any npz; :func:`npz_layout` finds where each array lies.
-    Member order and bytes are deterministic (fixed timestamps).
+    ``np.load`` reads it like any npz; :func:`npz_layout` finds where each array lies. Member
+    order and bytes are deterministic (fixed timestamps). Write it with :func:`write_atomic`.
     """
     if align < 64 or align & (align - 1):
         raise ValueError(f"align must be a power of two >= 64, got {align}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w+b") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
-            for name, arr in arrays.items():
-                arr = np.ascontiguousarray(arr)
-                body = io.BytesIO()
-                np.lib.format.write_array(body, arr, allow_pickle=False)
-                data = body.getbuffer()
-                header_len = len(data) - arr.nbytes
-                fname = f"{name}.npy".encode()
-                start = fh.tell() + _LOCAL_HEADER + len(fname) + 4 + header_len
-                pad = -start % align
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_STORED
-                info.extra = (
-                    _PAD_FIELD_ID.to_bytes(2, "little") + pad.to_bytes(2, "little") + (b"\0" * pad)
-                )
-                zf.writestr(info, data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            arr = np.ascontiguousarray(arr)
+            body = io.BytesIO()
+            np.lib.format.write_array(body, arr, allow_pickle=False)
+            data = body.getbuffer()
+            header_len = len(data) - arr.nbytes
+            fname = f"{name}.npy"
+            start = buf.tell() + _LOCAL_HEADER + len(fname.encode()) + 4 + header_len
+            pad = -start % align
+            info = zipfile.ZipInfo(fname, date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_STORED
+            info.extra = (
+                _PAD_FIELD_ID.to_bytes(2, "little") + pad.to_bytes(2, "little") + (b"\0" * pad)
+            )
+            zf.writestr(info, data)
+    return buf.getvalue()
 
 
 def npz_layout(path: str | os.PathLike[str]) -> dict[str, tuple[int, tuple[int, ...], np.dtype]]:

@@ -19,7 +19,7 @@ from hd_gym.envs.observation import (
     pad_observation,
     phase_tables,
 )
-from hd_gym.files import npz_layout, write_npz_aligned
+from hd_gym.files import npz_aligned_bytes, npz_layout, write_atomic
 
 
 def _padded_crop(a: np.ndarray, r0: int, c0: int, s: int, value: float) -> np.ndarray:
@@ -84,7 +84,7 @@ def test_aligned_npz_round_trip_and_errors(tmp_path: Path) -> None:
     arrays = {"safe": rng.integers(0, 3, (5, 7)).astype(np.uint8),
               "level0/points": rng.random((9, 9, 3)).astype(np.float32),
               "level0/valid": rng.random((9, 9)) > 0.5, "empty": np.zeros(0, np.int32)}  # fmt: skip
-    path = write_npz_aligned(tmp_path / "a.npz", arrays)
+    path = write_atomic(tmp_path / "a.npz", npz_aligned_bytes(arrays))
     with np.load(path) as z:  # an ordinary npz to numpy
         assert sorted(z.files) == sorted(arrays)
         for k, a in arrays.items():
@@ -95,7 +95,7 @@ def test_aligned_npz_round_trip_and_errors(tmp_path: Path) -> None:
         assert offset % 4096 == 0 and shape == arrays[k].shape and dtype == arrays[k].dtype
         got = np.frombuffer(raw, dtype, int(np.prod(shape)), offset).reshape(shape)
         np.testing.assert_array_equal(got, arrays[k])
-    assert write_npz_aligned(tmp_path / "b.npz", arrays).read_bytes() == raw  # deterministic
+    assert npz_aligned_bytes(arrays) == raw  # deterministic
     np.savez_compressed(tmp_path / "c.npz", **{"x": np.zeros(10)})
     with pytest.raises(ValueError, match="compressed"):
         npz_layout(tmp_path / "c.npz")
@@ -110,4 +110,4 @@ def test_aligned_npz_round_trip_and_errors(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="x: uint8"):
         npz_layout(tmp_path / "e.npz")
     with pytest.raises(ValueError, match="power of two"):
-        write_npz_aligned(tmp_path / "f.npz", arrays, align=100)
+        npz_aligned_bytes(arrays, align=100)

@@ -98,7 +98,7 @@ class BennuHDEnv(gym.Env):
         self._episode: EpisodeScene | None = None
         self._view: View | None = None
         self._divert_view: View | None = None
-        self._divert: tuple[np.ndarray, np.ndarray] = (np.zeros(0, bool), np.zeros(0))
+        self._divert: tuple[np.ndarray, np.ndarray] | None = None
         self._level = 0
         self._budget_left = float(cfg["divert_budget_m"])
         self._done = False
@@ -177,7 +177,7 @@ class BennuHDEnv(gym.Env):
         Computed once per view (action_masks() and step() both ask).
         """
         v = self.current_view
-        if self._divert_view is v:
+        if self._divert_view is v and self._divert is not None:
             return self._divert
         r, c = self._centers[:, 0], self._centers[:, 1]
         seen = v.valid[r, c]

@@ -24,7 +24,6 @@ import numpy as np
 
 __all__ = [
     "LN2",
-    "OBS_CHANNELS",
     "OBS_PAD",
     "crop_observation",
     "crop_window",
@@ -32,12 +31,11 @@ __all__ = [
     "observation_maps",
     "pad_observation",
     "phase_tables",
+    "table_shape",
     "to_u8",
 ]
 
 LN2 = math.log(2.0)
-#: The channels of a stacked observation table, in order.
-OBS_CHANNELS = ("image", "safety", "entropy")
 #: What a crop is padded with outside its level view: image, P(safe), entropy.
 OBS_PAD = (0.0, 0.0, LN2)
 _SAFETY_SCALE = np.float32(255.0)
@@ -75,6 +73,14 @@ def pad_observation(factor: int, pad: tuple[float, float, float]) -> np.ndarray:
     return np.array([m[0, 0] for m in observation_maps(*blocks, 1)], np.uint8)
 
 
+def table_shape(m: int, factor: int) -> tuple[int, int, int, int, int]:
+    """Shape of :func:`phase_tables` of an M x M level view: (f, f, Q, Q, 3) with
+    ``Q = ceil((M + f - 1) / f)``, so that every block that overlaps the view is in it."""
+    f = int(factor)
+    q = -(-(m + f - 1) // f)
+    return (f, f, q, q, 3)
+
+
 def phase_tables(
     image: np.ndarray,
     prob_safe: np.ndarray,
@@ -87,7 +93,7 @@ def phase_tables(
     ``table[p, q, i, j]`` holds the (image, safety, entropy) observation of the ``f x f`` block
     starting at row ``f i + p - (f - 1)``, column ``f j + q - (f - 1)`` of the level view, which
     is padded with ``pad`` outside (the values a crop that leaves the view is padded with).
-    ``Q = ceil((M + f - 1) / f)``: every block that overlaps the view is in the table.
+    ``Q`` as in :func:`table_shape`.
     """
     f = int(factor)
     if f < 1:
@@ -97,7 +103,8 @@ def phase_tables(
         raise ValueError(f"maps must be square and alike, got {image.shape}, {prob_safe.shape}, "
                          f"{entropy.shape}")  # fmt: skip
     lead = f - 1
-    q = -(-(m + lead) // f)
+    shape = table_shape(m, f)
+    q = shape[2]
     side = lead + f * q + f  # room for the last phase's last block
     maps = []
     for a, value, dtype in ((image, pad[0], np.uint8), (prob_safe, pad[1], np.float32),
@@ -105,7 +112,7 @@ def phase_tables(
         buf = np.full((side, side), value, dtype)
         buf[lead : lead + m, lead : lead + m] = a
         maps.append(buf)
-    table = np.empty((f, f, q, q, 3), np.uint8)
+    table = np.empty(shape, np.uint8)
     for p in range(f):
         for c in range(f):
             subs = [b[p : p + f * q, c : c + f * q] for b in maps]

@@ -55,7 +55,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hd_gym.envs.observation import phase_tables
-from hd_gym.files import json_bytes, write_atomic, write_npz_aligned
+from hd_gym.files import json_bytes, npz_aligned_bytes, write_atomic
 
 __all__ = [
     "ARRAYS_FILE",
@@ -394,7 +394,7 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
         levels.append({**lc.to_dict(), "frame_gsd_m": frame.gsd_m,
                        "imaging_depth_m": frame.imaging_depth_m,
                        "visibility_ratio": frame.visibility_ratio, "gain": frame.gain})  # fmt: skip
-    write_npz_aligned(tmp / ARRAYS_FILE, packed)
+    write_atomic(tmp / ARRAYS_FILE, npz_aligned_bytes(packed))
     d = scene.dem
     meta = {
         "format": FORMAT,

@@ -28,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from hd_gym.envs.observation import OBS_PAD, crop_observation, crop_window, pad_observation
+from hd_gym.envs.observation import (
+    LN2,
+    OBS_PAD,
+    crop_observation,
+    crop_window,
+    pad_observation,
+    table_shape,
+)
 from hd_gym.envs.precompute import (
     ARRAYS_FILE,
     FORMAT,
@@ -41,7 +48,6 @@ from hd_gym.files import npz_layout
 
 __all__ = ["LN2", "ReplaySource", "ReplayWarning", "crop_window"]
 
-LN2 = math.log(2.0)
 # what a pixel outside the level view holds
 PAD = {"image": OBS_PAD[0], "prob_safe": OBS_PAD[1], "entropy": OBS_PAD[2], "mutual_info": 0.0,
        "label": 255, "points": np.nan, "valid": False}  # fmt: skip
@@ -70,8 +76,7 @@ def _dtypes(m: int, factor: int | None) -> dict[str, tuple[tuple[int, ...], np.d
            "valid": ((m, m), np.dtype(bool)),
            "lit_sum": ((m + 1, m + 1), np.dtype(np.int32))}  # fmt: skip
     if factor is not None:
-        q = -(-(m + factor - 1) // factor)
-        out["obs"] = ((factor, factor, q, q, 3), u8)
+        out["obs"] = (table_shape(m, factor), u8)
     return out
 
 

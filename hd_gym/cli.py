@@ -32,16 +32,7 @@ from tqdm import tqdm
 
 from hd_gym import hazard as hz
 from hd_gym import reference, terrain, viz
-
-
-def site_choice(name: str) -> str:
-    """argparse type: a site preset name, lower-cased, or an error listing the presets."""
-    key = name.strip().lower()
-    if key not in terrain.SITES:
-        raise argparse.ArgumentTypeError(
-            f"unknown site {name!r}; choose one of {', '.join(terrain.SITES)}"
-        )
-    return key
+from hd_gym.cliutil import env_kv, site_choice  # also importable from here
 
 
 def _positive(text: str) -> float:
@@ -156,19 +147,6 @@ def cmd_hazard(args: argparse.Namespace) -> int:
     _print_table([row])
     print(f"wrote {args.out}")
     return 0
-
-
-def env_kv(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` with VALUE read as a Python literal when it is one (else a string)."""
-    import ast
-
-    key, sep, value = text.partition("=")
-    if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        return key.strip(), ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        return key.strip(), value
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

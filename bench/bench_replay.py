@@ -69,7 +69,7 @@ def bench_env(
     import hd_gym  # noqa: F401 - registers BennuHD-v0
 
     cfg = {**config, "source": "replay", "replay_dir": str(store)}
-    env = gym.make("BennuHD-v0", config=cfg, max_episode_steps=int(config["descent_steps"]))
+    env = gym.make("BennuHD-v0", config=cfg)
     env.reset(seed=0)
     env.action_space.seed(0)
     steps_rates, cpu_rates, ep_rates = [], [], []
@@ -117,7 +117,7 @@ def main() -> None:
     manifest = json.loads((store / "manifest.json").read_text())
     c = manifest["config"]
     config = make_config(image_size=c["image_size"], obs_size=c["obs_size"],
-                         descent_steps=c["descent_steps"],
+                         grid_size=c["grid_size"], descent_steps=c["descent_steps"],
                          gsd_schedule=tuple(c["gsd_schedule"]), hazard_mode=c["hazard_mode"],
                          camera=c["camera"], renderer=c["renderer"], extent_m=c["extent_m"],
                          resolution_m=c["resolution_m"], start_jitter_m=c["start_jitter_m"],

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from hd_gym.envs.source import EpisodeScene, View
+from hd_gym.envs.truth import TruthMap
 from hd_gym.scene import Scene, Sun
 
 __all__ = ["LiveSource", "ViewTimings", "make_view", "load_model", "resolve_device"]
@@ -189,6 +190,7 @@ class LiveSource:
         self.episode: EpisodeScene | None = None
         self.sun: Sun | None = None
         self.timings = ViewTimings()
+        self._truth: tuple[Scene, TruthMap] | None = None
 
     # ------------------------------------------------------------------ resources
 
@@ -255,14 +257,33 @@ class LiveSource:
 
     # --------------------------------------------------------------------- protocol
 
-    def new_scene(self, rng: np.random.Generator) -> EpisodeScene:
-        """Draw site, terrain seed, sun and start point from ``rng`` and build the scene."""
+    def new_scene(self, rng: np.random.Generator, scene: Any = None) -> EpisodeScene:
+        """Draw site, terrain seed, sun and start point from ``rng`` and build the scene.
+
+        ``scene``: a dict with ``site``, ``scene_seed``, ``sun_incidence_deg`` and
+        ``sun_azimuth_deg`` forces those (only the start point is drawn then).
+        """
         cfg = self.config
-        site = str(cfg["sites"][int(rng.integers(len(cfg["sites"])))])
-        seed = int(rng.integers(0, 2**31 - 1))
-        lo, hi = cfg["sun_incidence_deg"]
-        inc = float(rng.uniform(lo, hi))
-        az = float(rng.uniform(0.0, 360.0))
+        if scene is None:
+            site = str(cfg["sites"][int(rng.integers(len(cfg["sites"])))])
+            seed = int(rng.integers(0, 2**31 - 1))
+            lo, hi = cfg["sun_incidence_deg"]
+            inc = float(rng.uniform(lo, hi))
+            az = float(rng.uniform(0.0, 360.0))
+        else:
+            if not isinstance(scene, dict) or not {
+                "site",
+                "scene_seed",
+                "sun_incidence_deg",
+                "sun_azimuth_deg",
+            } <= set(scene):
+                raise ValueError(
+                    f"options['scene']={scene!r}: the live source needs a dict with site, "
+                    "scene_seed, sun_incidence_deg and sun_azimuth_deg (e.g. a replay "
+                    "manifest row or SceneDraw.to_dict())"
+                )  # fmt: skip
+            site, seed = str(scene["site"]), int(scene["scene_seed"])
+            inc, az = float(scene["sun_incidence_deg"]), float(scene["sun_azimuth_deg"])
         j = float(cfg["start_jitter_m"])
         start = rng.uniform(-j, j, 2) if j > 0 else np.zeros(2)
         if self._key != (site, seed) or self._scene is None:
@@ -297,19 +318,20 @@ class LiveSource:
         self.timings.perception_s = v.meta["perception_s"]
         return v
 
+    @property
+    def truth(self) -> TruthMap:
+        """The current scene's ALHAT truth (the config's hazard mode) at DEM resolution."""
+        scene = self.scene
+        if self._truth is None or self._truth[0] is not scene:
+            h = scene.hazard(self.config["hazard_mode"])
+            d = scene.dem
+            tm = TruthMap(h.safe & h.valid, h.valid, d.x0, d.y0, d.resolution)
+            self._truth = (scene, tm)
+        return self._truth[1]
+
     def safe_at(self, xy: np.ndarray) -> bool | None:
         """ALHAT ground truth (the config's hazard mode) at the DEM cell nearest ``xy``."""
-        xy = np.asarray(xy, np.float64).reshape(2)
-        if not np.all(np.isfinite(xy)):
-            return None
-        scene = self.scene
-        i, j, inside = scene.cell_of(xy[:1], xy[1:])
-        if not bool(inside[0]):
-            return None
-        h = scene.hazard(self.config["hazard_mode"])
-        if hasattr(h, "valid") and not bool(h.valid[i[0], j[0]]):
-            return None
-        return bool(h.safe[i[0], j[0]])
+        return self.truth.safe_at(np.asarray(xy, np.float64).reshape(2))
 
     def close(self) -> None:
         """Drop the renderer (its GL context) and the scene."""
@@ -326,4 +348,5 @@ class LiveSource:
         state["_renderer"] = None
         state["_scene"] = None
         state["_device"] = None
+        state["_truth"] = None
         return state

@@ -1,37 +1,47 @@
-"""Precompute the per-level views that the replay source crops: ``bennu-hd precompute``.
+"""Precompute the lean replay store that the replay source serves: ``bennu-hd precompute``.
 
 For every scene (site, terrain seed, sun) and every descent level ``k`` one wide nadir *level
 view* is rendered from the altitude of that level (GSD ``gsd_schedule[k]`` at the DEM centre,
-the focal length in pixels of the env's camera at ``image_size`` px), wide enough that every
-view centre the env can reach at that level (start jitter + divert budget) plus half a view fits
-in it, and clipped to the DEM. BICNet MC dropout runs once over the whole level view. The
-replay source (:mod:`hd_gym.envs.replay`) then serves each view as a crop of these arrays.
+the focal length in pixels of the env's camera at ``image_size``), wide enough that every view
+centre the env can reach at that level (start jitter + divert budget) plus half a view fits in
+it, and clipped to the DEM. BICNet MC dropout runs once over the whole level view. Then only
+what an env step reads is kept, on the *lattice* of one pixel in ``f x f``
+(``f = image_size / obs_size``, offset ``o = (image_size // 2) mod f``): the replay source cuts
+every view at a crop origin that is a multiple of ``f``, so the observation is a slice of the
+level view's block means and every grid-cell centre is a lattice pixel.
 
 Layout of a store directory::
 
-    manifest.json                       format, config, arguments, scene list, completeness
+    manifest.json                       format, config, arguments, split, scene list,
+                                        completeness
     scenes/<site>-<NNNN>/scene.json     the scene's draw, DEM geometry and level cameras;
                                         written last (the directory is renamed into place)
     scenes/<site>-<NNNN>/arrays.npz     every array of the scene, uncompressed and aligned
                                         so that one memory map serves them all:
-        safe                            (H, W) uint8 ALHAT map of the hazard mode at DEM
-                                        resolution: 1 safe, 0 unsafe, 255 invalid cell
-        elevation                       (H, W) float32 DEM heights (for the crop centre)
-        level<k>/image, label           (M, M) uint8 level view and its per-pixel labels
-        level<k>/prob_safe, entropy,    (M, M) float32 BICNet MC-dropout maps
-                 mutual_info
-        level<k>/points, valid          (M, M, 3) float32 surface points, (M, M) bool
-        level<k>/lit_sum                (M+1, M+1) int32 summed-area table of the sunlit
-                                        pixels (visibility ratio of any crop)
-        level<k>/obs                    (f, f, Q, Q, 3) uint8 observation blocks of every
-                                        crop offset (:func:`hd_gym.envs.observation.
-                                        phase_tables`, f = image_size / obs_size); absent
-                                        when obs_size does not divide image_size
+        safe_bits, valid_bits           (H, ceil(W / 8)) uint8: the ALHAT truth of the hazard
+                                        mode at DEM resolution, bit-packed along rows
+                                        (:mod:`hd_gym.envs.truth`)
+        coarse_z                        (H / c, W / c) float32 block-mean DEM heights (c =
+                                        COARSE_CELLS): where to look for a view centre
+        level<k>/obs                    (Q, Q, 4) uint8 observation blocks (image, safety,
+                                        entropy, epistemic) of the M x M level view, Q = M / f
+        level<k>/points                 (Q, Q, 2) float32 site-frame x, y seen by the lattice
+                                        pixels, NaN where none
+        level<k>/prob_safe, entropy     (Q, Q) float32 BICNet MC maps at the lattice pixels
+        level<k>/mutual_info            (Q, Q) float16 at the lattice pixels
+        level<k>/label                  (Q, Q) uint8 per-pixel ALHAT label (1/0/255)
+        level<k>/counts                 (Q+1, Q+1, 2) int32 summed-area tables over f x f
+                                        blocks of the lit and of the surface-seeing pixels
+        level<k>/depth_sum              (Q+1, Q+1) float64 summed-area table of the z-depth
+                                        of the surface-seeing pixels (mean depth of a crop:
+                                        the live definition of altitude and GSD)
 
-``np.load(".../arrays.npz")`` reads a scene for inspection. A scene is written into
+At the env defaults this is about 3.7 MB a scene (the full-resolution store of format 2 held
+~52 MB). ``np.load(".../arrays.npz")`` reads a scene for inspection. A scene is written into
 ``scenes/.tmp-<name>`` and renamed into place, so a scene directory is complete or absent; an
 interrupted run resumes with the scenes it lacks. Scene ``i`` of ``site`` draws everything
-from ``SeedSequence([seed, crc32(site), i])``, so the same arguments give bit-identical files.
+from ``SeedSequence([seed, crc32(site), i])``, so the same arguments give bit-identical files
+with one process, ``--workers N`` or Ray (tested).
 """
 
 from __future__ import annotations
@@ -54,7 +64,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from hd_gym.envs.observation import phase_tables
+from hd_gym.envs import truth
+from hd_gym.envs.observation import lattice_observation
 from hd_gym.files import json_bytes, npz_aligned_bytes, write_atomic
 
 __all__ = [
@@ -74,11 +85,17 @@ __all__ = [
     "scene_name",
 ]
 
-FORMAT = "bennu-hd-replay-2"
+FORMAT = "bennu-hd-replay-3"
+OLD_FORMATS = ("bennu-hd-replay-1", "bennu-hd-replay-2")
 ARRAYS_FILE = "arrays.npz"
-LEVEL_ARRAYS = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid",
-                "lit_sum")  # fmt: skip
+LEVEL_ARRAYS = ("obs", "points", "prob_safe", "entropy", "mutual_info", "label", "counts",
+                "depth_sum")  # fmt: skip
+OBS_CHANNELS = ("image", "safety", "entropy", "epistemic")
 EDGE_MARGIN_PX = 4  # extra pixels around the reachable views (rounding)
+COARSE_CELLS = 8  # DEM cells per side of a coarse_z block
+# torch's CPU results change (in the last bits) with its thread count, so BICNet always runs on
+# this many threads: one process, --workers N and Ray then write the same bytes
+PERCEPTION_THREADS = 1
 
 
 def default_gsd_schedule(steps: int) -> tuple[float, ...]:
@@ -129,6 +146,7 @@ class ReplayConfig:
 
     image_size: int = 256
     obs_size: int = 64
+    grid_size: int = 16
     gsd_schedule: tuple[float, ...] = field(default_factory=lambda: default_gsd_schedule(3))
     hazard_mode: str = "slope_roughness"
     camera: str = "samcam"
@@ -150,6 +168,9 @@ class ReplayConfig:
         if int(self.obs_size) != self.obs_size or not 1 <= self.obs_size <= self.image_size:
             raise ValueError(f"obs_size must be an integer in 1..image_size={self.image_size}, "
                              f"got {self.obs_size}")  # fmt: skip
+        if int(self.grid_size) != self.grid_size or not 1 <= self.grid_size <= self.obs_size:
+            raise ValueError(f"grid_size must be an integer in 1..obs_size={self.obs_size}, "
+                             f"got {self.grid_size}")  # fmt: skip
         if int(self.mc_samples) != self.mc_samples or self.mc_samples < 1:
             raise ValueError(f"mc_samples must be a positive integer, got {self.mc_samples}")
         for name in ("extent_m", "resolution_m"):
@@ -174,9 +195,9 @@ class ReplayConfig:
         elif steps is not None and int(steps) != len(sched):
             raise ValueError(f"gsd_schedule has {len(sched)} levels but descent_steps={steps}")
         vals: dict[str, Any] = {}
-        for f in ("image_size", "obs_size", "hazard_mode", "camera", "renderer", "extent_m",
-                  "resolution_m", "start_jitter_m", "divert_budget_m", "sun_incidence_deg",
-                  "mc_samples", "checkpoint"):  # fmt: skip
+        for f in ("image_size", "obs_size", "grid_size", "hazard_mode", "camera", "renderer",
+                  "extent_m", "resolution_m", "start_jitter_m", "divert_budget_m",
+                  "sun_incidence_deg", "mc_samples", "checkpoint"):  # fmt: skip
             vals[f] = overrides.pop(f) if f in overrides else _get(config, f, getattr(d, f))
         if overrides:
             raise TypeError(f"unknown replay settings {sorted(overrides)}")
@@ -184,6 +205,7 @@ class ReplayConfig:
         return cls(
             image_size=int(vals["image_size"]),
             obs_size=int(vals["obs_size"]),
+            grid_size=int(vals["grid_size"]),
             gsd_schedule=tuple(float(g) for g in sched),
             hazard_mode=str(vals["hazard_mode"]),
             camera=str(vals["camera"]).strip().lower(),
@@ -204,16 +226,45 @@ class ReplayConfig:
 
     @property
     def obs_factor(self) -> int | None:
-        """``image_size / obs_size`` when it is an integer (observation tables are stored)."""
+        """``image_size / obs_size`` when it is an integer (else no lean store can be made)."""
         return self.image_size // self.obs_size if self.image_size % self.obs_size == 0 else None
+
+    @property
+    def lattice(self) -> tuple[int, int]:
+        """(stride f, offset o) of the stored pixels; ValueError when this config has none.
+
+        The view's centre pixel ``image_size // 2`` and every grid-cell centre
+        ``(S // G) j + (S // G) // 2`` must be lattice pixels, and ``f`` must divide a cell.
+        """
+        f = self.obs_factor
+        s, g = self.image_size, self.grid_size
+        if f is None:
+            raise ValueError(f"obs_size={self.obs_size} does not divide image_size={s}: a replay "
+                             "store keeps f x f blocks; choose obs_size with image_size / "
+                             "obs_size an integer")  # fmt: skip
+        o = (s // 2) % f
+        cell = s // g if s % g == 0 else 0
+        if cell == 0 or cell % f or (cell // 2) % f != o:
+            raise ValueError(f"grid_size={g}: the cell centres of a {g} x {g} grid on {s} px "
+                             f"are not on the {f}-pixel lattice of the store (offset {o}); "
+                             "choose grid_size with image_size / grid_size a multiple of "
+                             f"{2 * f}")  # fmt: skip
+        return f, o
 
     @property
     def reach_m(self) -> float:
         """Largest offset of a view centre from the DEM centre along x or y."""
         return self.start_jitter_m + self.divert_budget_m
 
+    def hazard_params(self) -> dict[str, Any]:
+        """The ALHAT parameters the store's truth is computed with (for the env's check)."""
+        from hd_gym.hazard import HazardParams
+
+        return asdict(HazardParams(resolution=self.resolution_m, mode=self.hazard_mode))
+
     def store_dict(self, sha256: str, entropy_threshold: float) -> dict[str, Any]:
-        """What the manifest records: every setting but the checkpoint path, plus its hash."""
+        """What the manifest records: every setting but the checkpoint path, plus its hash,
+        the terrain generator's version and the ALHAT parameters."""
         d = asdict(self)
         d.pop("checkpoint")
         d["gsd_schedule"] = list(self.gsd_schedule)
@@ -221,11 +272,13 @@ class ReplayConfig:
         d["descent_steps"] = self.descent_steps
         d["checkpoint_sha256"] = sha256
         d["entropy_threshold"] = float(entropy_threshold)
+        d["terrain_version"] = _terrain_version()
+        d["hazard_params"] = self.hazard_params()
         return d
 
 
-def _ceil32(x: float) -> int:
-    return int(32 * math.ceil(x / 32.0 - 1e-9))
+def _ceil_to(x: float, step: int) -> int:
+    return int(step * math.ceil(x / step - 1e-9))
 
 
 def level_size(
@@ -237,7 +290,7 @@ def level_size(
     center_z: float,
     focal_px: float,
 ) -> int:
-    """Side M (px, a multiple of 32) of the level view of ``level`` over a DEM.
+    """Side M (px, a multiple of 32 and of the observation factor) of the level view.
 
     The camera looks straight down from ``gsd * focal_px`` above ``(0, 0, center_z)``; a
     surface point ``(x, y, z)`` appears ``focal_px * x / depth`` px off the image centre, so
@@ -257,7 +310,8 @@ def level_size(
     centre_half = float(off[reach].max()) if reach.any() else 0.0
     need = centre_half + cfg.image_size / 2 + EDGE_MARGIN_PX
     half = min(need, dem_half + EDGE_MARGIN_PX)
-    return max(_ceil32(2 * half), _ceil32(cfg.image_size))
+    step = math.lcm(32, cfg.obs_factor or 1)  # BICNet's stride and whole f x f blocks
+    return max(_ceil_to(2 * half, step), _ceil_to(cfg.image_size, step))
 
 
 def scene_name(site: str, index: int) -> str:
@@ -319,6 +373,68 @@ class LevelCamera:
                 "rotation": [list(r) for r in self.rotation]}  # fmt: skip
 
 
+def coarse_heights(elevation: np.ndarray, cells: int) -> np.ndarray:
+    """(ceil(H / c), ceil(W / c)) float32 block means of the finite DEM heights (NaN: none)."""
+    z = np.asarray(elevation, np.float64)
+    h, w = z.shape
+    hc, wc = -(-h // cells), -(-w // cells)
+    pad = np.full((hc * cells, wc * cells), np.nan)
+    pad[:h, :w] = z
+    blocks = pad.reshape(hc, cells, wc, cells)
+    ok = np.isfinite(blocks)
+    n = ok.sum(axis=(1, 3))
+    total = np.where(ok, blocks, 0.0).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.maximum(n, 1), np.nan).astype(np.float32)
+
+
+def _sat(a: np.ndarray, dtype: Any) -> np.ndarray:
+    """Summed-area table with a zero first row and column: ``out[i, j] = a[:i, :j].sum()``."""
+    out = np.zeros((a.shape[0] + 1, a.shape[1] + 1) + a.shape[2:], dtype)
+    out[1:, 1:] = np.cumsum(np.cumsum(a, axis=0, dtype=dtype), axis=1, dtype=dtype)
+    return out
+
+
+def lattice_arrays(
+    cfg: ReplayConfig,
+    image: np.ndarray,
+    prob_safe: np.ndarray,
+    entropy: np.ndarray,
+    mutual_info: np.ndarray,
+    label: np.ndarray,
+    points: np.ndarray,
+    depth: np.ndarray,
+    shadow: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The stored arrays of one M x M level view (see the module docstring for each)."""
+    f, o = cfg.lattice
+    m = image.shape[0]
+    if m % f:
+        raise ValueError(f"level view side {m} is not a multiple of the lattice stride {f}")
+    q = m // f
+    pts = np.asarray(points, np.float32)
+    seen = np.all(np.isfinite(pts), axis=-1)
+    lit = seen & ~np.asarray(shadow, bool)
+    zdepth = np.where(seen & np.isfinite(depth), np.asarray(depth, np.float64), 0.0)
+
+    def blocks(a: np.ndarray) -> np.ndarray:
+        return a.reshape(q, f, q, f).sum(axis=(1, 3))
+
+    counts = np.stack([blocks(lit.astype(np.int64)), blocks(seen.astype(np.int64))], axis=-1)
+    sub = (slice(o, None, f), slice(o, None, f))
+    xy = np.where(seen[sub][..., None], pts[sub][..., :2], np.float32(np.nan))
+    return {
+        "obs": lattice_observation(image, prob_safe, entropy, mutual_info, q),
+        "points": np.ascontiguousarray(xy, np.float32),
+        "prob_safe": np.ascontiguousarray(np.asarray(prob_safe, np.float32)[sub]),
+        "entropy": np.ascontiguousarray(np.asarray(entropy, np.float32)[sub]),
+        "mutual_info": np.ascontiguousarray(np.asarray(mutual_info)[sub], np.float16),
+        "label": np.ascontiguousarray(np.asarray(label, np.uint8)[sub]),
+        "counts": _sat(counts, np.int32),
+        "depth_sum": _sat(blocks(zdepth), np.float64),
+    }
+
+
 # ------------------------------------------------------------------------------ rendering
 
 _WORKER: dict[str, Any] = {}  # per process: renderer (a GL context) and model
@@ -336,13 +452,29 @@ def _resources(cfg: ReplayConfig) -> tuple[Any, Any]:
     return _WORKER["renderer"], _WORKER["model"]
 
 
-def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
-    """Render, perceive and write one scene; returns its name (a worker's unit of work)."""
+def _perceive(model: Any, image: np.ndarray, samples: int, seed: int) -> Any:
+    """BICNet MC dropout on PERCEPTION_THREADS torch threads (the caller's count restored)."""
+    import torch
+
+    from perception import mc_predict
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(PERCEPTION_THREADS)
+    try:
+        return mc_predict(model, image, samples=samples, seed=seed, device="cpu")
+    finally:
+        torch.set_num_threads(threads)
+
+
+def scene_bytes(cfg: ReplayConfig, draw: SceneDraw) -> tuple[str, bytes, bytes]:
+    """Render and perceive one scene: its name, ``arrays.npz`` and ``scene.json`` bytes.
+
+    A worker's unit of work (a process of ``--workers`` or a Ray task); the caller writes.
+    """
     from dataclasses import replace
 
     from hd_gym.camera import get_camera, place_camera
     from hd_gym.scene import Scene, Sun
-    from perception import mc_predict
 
     renderer, model = _resources(cfg)
     scene = Scene.from_site(draw.site, draw.scene_seed, extent_m=cfg.extent_m,
@@ -352,12 +484,12 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
     z0 = float(scene.surface_at(np.zeros(1), np.zeros(1))[0][0])
     base = get_camera(cfg.camera, cfg.image_size)
     dx, dy = scene.dem.xy()
-    final = Path(scenes_dir) / draw.name
-    tmp = Path(scenes_dir) / f".tmp-{draw.name}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    safe = np.where(hz.valid, hz.safe.astype(np.uint8), np.uint8(255)).astype(np.uint8)
-    packed = {"safe": safe, "elevation": scene.dem.elevation.astype(np.float32)}
+    h, w = hz.safe.shape
+    packed: dict[str, np.ndarray] = {
+        "safe_bits": truth.pack(hz.safe & hz.valid),
+        "valid_bits": truth.pack(hz.valid),
+        "coarse_z": coarse_heights(scene.dem.elevation, COARSE_CELLS),
+    }
     levels = []
     for k, gsd in enumerate(cfg.gsd_schedule):
         m = level_size(cfg, k, dx, dy, scene.dem.elevation, z0, base.focal_px)
@@ -367,26 +499,10 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
         pose = place_camera(cam_m, np.array([0.0, 0.0, z0]), gsd_m=float(gsd))
         frame = renderer.render(scene, cam_m, pose, sun, seed=draw.level_seeds[k],
                                 modes=(cfg.hazard_mode,))  # fmt: skip
-        mc = mc_predict(model, frame.image, samples=cfg.mc_samples, seed=draw.level_seeds[k],
-                        device="cpu")  # fmt: skip
-        points = np.ascontiguousarray(frame.points, np.float32)
-        valid = np.all(np.isfinite(points), axis=-1)
-        lit = valid & ~frame.shadow
-        lit_sum = np.zeros((m + 1, m + 1), np.int32)
-        lit_sum[1:, 1:] = np.cumsum(np.cumsum(lit, axis=0, dtype=np.int32), axis=1)
-        arrays = {
-            "image": np.asarray(frame.image, np.uint8),
-            "prob_safe": np.asarray(mc.prob_safe, np.float32),
-            "entropy": np.asarray(mc.entropy, np.float32),
-            "mutual_info": np.asarray(mc.mutual_info, np.float32),
-            "label": np.asarray(frame.label(cfg.hazard_mode), np.uint8),
-            "points": points,
-            "valid": valid,
-            "lit_sum": lit_sum,
-        }
-        if cfg.obs_factor is not None:
-            arrays["obs"] = phase_tables(arrays["image"], arrays["prob_safe"], arrays["entropy"],
-                                         cfg.obs_factor)  # fmt: skip
+        mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k])
+        arrays = lattice_arrays(cfg, frame.image, mc.prob_safe, mc.entropy, mc.mutual_info,
+                                frame.label(cfg.hazard_mode), frame.points, frame.depth,
+                                frame.shadow)  # fmt: skip
         packed.update({f"level{k}/{name}": a for name, a in arrays.items()})
         lc = LevelCamera(k, float(gsd), m, float(cam_m.focal_px),
                          tuple(float(v) for v in pose.position),
@@ -394,21 +510,32 @@ def _render_scene(cfg: ReplayConfig, draw: SceneDraw, scenes_dir: str) -> str:
         levels.append({**lc.to_dict(), "frame_gsd_m": frame.gsd_m,
                        "imaging_depth_m": frame.imaging_depth_m,
                        "visibility_ratio": frame.visibility_ratio, "gain": frame.gain})  # fmt: skip
-    write_atomic(tmp / ARRAYS_FILE, npz_aligned_bytes(packed))
     d = scene.dem
     meta = {
         "format": FORMAT,
         **draw.to_dict(),
-        "dem": {"x0": d.x0, "y0": d.y0, "resolution": d.resolution, "shape": list(d.shape)},
+        "dem": {"x0": d.x0, "y0": d.y0, "resolution": d.resolution, "shape": [h, w]},
+        "lattice": {"stride": cfg.lattice[0], "offset": cfg.lattice[1]},
+        "coarse_cells": COARSE_CELLS,
         "center_z": z0,
         "safe_fraction": hz.safe_fraction,
         "levels": levels,
     }
-    write_atomic(tmp / "scene.json", json_bytes(meta))
+    return draw.name, npz_aligned_bytes(packed), json_bytes(meta)
+
+
+def write_scene(scenes_dir: Path, name: str, arrays: bytes, meta: bytes) -> str:
+    """Write one scene into ``scenes/.tmp-<name>`` and rename it into place; returns ``name``."""
+    final = Path(scenes_dir) / name
+    tmp = Path(scenes_dir) / f".tmp-{name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    write_atomic(tmp / ARRAYS_FILE, arrays)
+    write_atomic(tmp / "scene.json", meta)
     if final.exists():  # an incomplete leftover (complete scenes are never redone)
         shutil.rmtree(final)
     os.rename(tmp, final)
-    return draw.name
+    return name
 
 
 # ------------------------------------------------------------------------------- manifest
@@ -454,7 +581,9 @@ def _check_existing(out: Path, arguments: dict, config: dict) -> None:
                          "another directory")  # fmt: skip
     for label, new, prev in (("argument", arguments, old_args), ("setting", config, old_cfg)):
         for key in sorted(set(new) | set(prev)):
-            if json.dumps(new.get(key)) != json.dumps(prev.get(key)):
+            # sort_keys: the manifest's dicts (hazard_params) are written with sorted keys
+            a, b = (json.dumps(d.get(key), sort_keys=True) for d in (new, prev))
+            if a != b:
                 raise ValueError(
                     f"{out} was precomputed with {label} {key}={prev.get(key)!r}; this call has "
                     f"{key}={new.get(key)!r}: use the same arguments to resume, or another "
@@ -465,23 +594,44 @@ def _check_existing(out: Path, arguments: dict, config: dict) -> None:
 def precompute(
     out_dir: str | os.PathLike[str],
     *,
-    sites: list[str] | tuple[str, ...] | str,
+    sites: list[str] | tuple[str, ...] | str | None = None,
     scenes_per_site: int,
-    seed: int,
+    seed: int | None = None,
+    split: str | None = None,
     config: Any = None,
     workers: int = 1,
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> Path:
     """Write (or complete) a replay store of ``scenes_per_site`` scenes per site; returns it.
 
+    ``split`` (``train`` / ``validation`` / ``test`` of :mod:`hd_gym.protocol`) gives the sites
+    and the seed of a protocol split; ``sites`` and ``seed`` given as well must agree with it.
     ``config`` is the env config (dict or attribute object; missing keys take the env
     defaults, see :class:`ReplayConfig`). Re-running with the same arguments completes a
     partial store and skips complete scenes; other arguments (or settings) on an existing
-    store raise ValueError. ``workers > 1`` renders whole scenes in spawned processes.
+    store raise ValueError. ``workers > 1`` renders whole scenes in spawned processes;
+    ``ray_address`` (``"local"`` for a local Ray, or a cluster address) runs them as Ray tasks.
+    Either way the files are byte-identical to a single process's.
     """
     from hd_gym import terrain
     from hd_gym.envs.live import load_model
 
+    if split is not None:
+        from hd_gym.protocol import get_split
+
+        sp = get_split(split)
+        if sites is not None and [
+            str(x).strip().lower() for x in (sites.split(",") if isinstance(sites, str) else sites)
+        ] != list(sp.sites):
+            raise ValueError(f"split {sp.name!r} is the sites {list(sp.sites)}; got sites={sites}"
+                             " (leave sites out with a split)")  # fmt: skip
+        if seed is not None and int(seed) != sp.seed:
+            raise ValueError(f"split {sp.name!r} has seed {sp.seed}; got seed={seed} (leave "
+                             "seed out with a split)")  # fmt: skip
+        sites, seed = list(sp.sites), sp.seed
+    if sites is None or seed is None:
+        raise ValueError("give a split, or both sites and seed")
     if isinstance(sites, str):
         sites = [s for s in sites.split(",") if s.strip()]
     site_list = [str(s).strip().lower() for s in sites]
@@ -499,9 +649,11 @@ def precompute(
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers}")
     cfg = ReplayConfig.from_config(config)
+    cfg.lattice  # noqa: B018 - raises ValueError for a config without a store lattice
     sha = checkpoint_sha256(cfg.checkpoint)
     _, threshold = load_model(cfg.checkpoint, "cpu")
-    arguments = {"sites": site_list, "scenes_per_site": int(scenes_per_site), "seed": int(seed)}
+    arguments = {"sites": site_list, "scenes_per_site": int(scenes_per_site), "seed": int(seed),
+                 "split": None if split is None else str(split).strip().lower()}  # fmt: skip
     stored = cfg.store_dict(sha, threshold)
     out = Path(out_dir)
     _check_existing(out, arguments, stored)
@@ -516,22 +668,71 @@ def precompute(
     todo = [d for d in draws if d.name not in done]
     bar = tqdm(total=len(draws), initial=len(draws) - len(todo), desc="replay scenes",
                unit="scene", disable=not progress)  # fmt: skip
+
+    def finish(result: tuple[str, bytes, bytes]) -> None:
+        done.add(write_scene(scenes_dir, *result))
+        bar.update()
+        if len(done) % 16 == 0:  # the manifest follows the progress (resume needs only files)
+            write_atomic(manifest_path, json_bytes(_manifest(arguments, stored, draws, done)))
+
     try:
-        if workers == 1 or len(todo) <= 1:
+        if ray_address is not None and todo:
+            _run_ray(cfg, todo, ray_address, finish)
+        elif workers == 1 or len(todo) <= 1:
             for d in todo:
-                done.add(_render_scene(cfg, d, str(scenes_dir)))
-                bar.update()
+                finish(scene_bytes(cfg, d))
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as ex:
-                futures = [ex.submit(_render_scene, cfg, d, str(scenes_dir)) for d in todo]
+            n = min(workers, len(todo))
+            threads = max(1, (os.cpu_count() or 1) // n)  # no oversubscription: it costs 3-14x
+            with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(threads,)) as ex:  # fmt: skip
+                futures = [ex.submit(scene_bytes, cfg, d) for d in todo]
                 for fut in as_completed(futures):
-                    done.add(fut.result())
-                    bar.update()
+                    finish(fut.result())
     finally:
         bar.close()
         write_atomic(manifest_path, json_bytes(_manifest(arguments, stored, draws, done)))
     return out
+
+
+def _init_worker(threads: int) -> None:
+    """A worker process's thread counts: torch, numba and OpenMP share the cores evenly."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["NUMBA_NUM_THREADS"] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        import numba
+
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    except (ImportError, ValueError):
+        pass
+
+
+def _run_ray(cfg: ReplayConfig, todo: list[SceneDraw], address: str, finish: Any) -> None:
+    """Render ``todo`` as Ray tasks (``address``: "local" or a cluster); the driver writes."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(
+            "--ray needs Ray, which is not installed: pip install "
+            "'bennu-hd[ray]' (or pip install ray)"
+        ) from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False)  # fmt: skip
+    try:
+        task = ray.remote(scene_bytes)
+        pending = [task.remote(cfg, d) for d in todo]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            finish(ray.get(ready[0]))
+    finally:
+        if started:
+            ray.shutdown()
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -545,11 +746,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "source='replay' crops; resumes an interrupted store.",
     )  # fmt: skip
     p.add_argument("out", type=Path, help="store directory")
-    p.add_argument("--sites", default="nightingale,kingfisher,osprey,sandpiper",
-                   help="comma-separated TAG-site presets")  # fmt: skip
+    p.add_argument("--split", default=None, choices=("train", "validation", "test"),
+                   help="a split of the benchmark protocol (its sites and seed; "
+                   "docs/benchmark.md)")  # fmt: skip
+    p.add_argument(
+        "--sites",
+        default=None,
+        help="comma-separated TAG-site presets (default: all four, or the split's)",
+    )
     p.add_argument("--scenes", type=int, default=8, help="scenes per site")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="base seed (default 0, or the split's)")
     p.add_argument("--image-size", type=int, default=256, help="env view side S in px")
+    p.add_argument("--grid-size", type=int, default=16, help="env action grid G")
     p.add_argument(
         "--obs-size",
         type=int,
@@ -575,6 +783,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--divert-budget", type=float, default=10.0, help="metres (env divert_budget_m)")
     p.add_argument("--sun-incidence", default="30,75", help="low,high degrees")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the scenes as Ray tasks: a local Ray, or the cluster at ADDRESS "
+                   "(needs the optional extra bennu-hd[ray])")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
     return p
@@ -587,6 +798,7 @@ def main(args: argparse.Namespace) -> int:
     config = make_config(
         image_size=args.image_size,
         obs_size=args.obs_size,
+        grid_size=args.grid_size,
         descent_steps=args.descent_steps,
         hazard_mode=args.hazard_mode,
         checkpoint=args.checkpoint,
@@ -602,12 +814,22 @@ def main(args: argparse.Namespace) -> int:
         divert_budget_m=args.divert_budget,
         sun_incidence_deg=tuple(float(v) for v in args.sun_incidence.split(",")),
     )
-    out = precompute(args.out, sites=args.sites, scenes_per_site=args.scenes, seed=args.seed,
-                     config=config, workers=args.workers,
-                     progress=not args.no_progress)  # fmt: skip
+    import time
+
+    sites, seed = args.sites, args.seed
+    if args.split is None:
+        sites = "nightingale,kingfisher,osprey,sandpiper" if sites is None else sites
+        seed = 0 if seed is None else seed
+    t0 = time.perf_counter()
+    out = precompute(args.out, sites=sites, scenes_per_site=args.scenes, seed=seed,
+                     split=args.split, config=config, workers=args.workers,
+                     ray_address=args.ray, progress=not args.no_progress)  # fmt: skip
+    took = time.perf_counter() - t0
     m = json.loads((out / "manifest.json").read_text())
     first = json.loads((out / "scenes" / m["scenes"][0]["name"] / "scene.json").read_text())
     sizes = [lv["size"] for lv in first["levels"]]
+    size = sum(f.stat().st_size for f in (out / "scenes").glob("*/arrays.npz"))
     print(f"{out}: {m['scene_count']} scenes, complete={m['complete']}, level views of "
-          f"{first['name']}: {sizes} px")  # fmt: skip
+          f"{first['name']}: {sizes} px; {size / 2**20 / max(m['scene_count'], 1):.2f} MiB a "
+          f"scene; this run {took:.0f} s")  # fmt: skip
     return 0

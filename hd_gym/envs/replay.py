@@ -1,17 +1,21 @@
-"""The replay view source: views cut from precomputed per-level views, no perception at run time.
+"""The replay view source: views cut from a lean precomputed store, no perception at run time.
 
 A store written by :func:`hd_gym.envs.precompute.precompute` holds, per scene and descent
-level, one wide nadir *level view* (image, BICNet maps, labels, surface points) rendered from
-that level's altitude above the DEM centre. :class:`ReplaySource` serves the view at level
-``k`` centred on ``center_xy`` as the ``S x S`` crop of the level view around the pixel where
-the surface point below ``center_xy`` appears, padded with invalid pixels where the crop leaves
-the level view. A scene is one file mapped once; a view's arrays are read-only slices of it
-(no copy unless padded), and its observation maps come from the stored phase tables
-(:mod:`hd_gym.envs.observation`), so a step reads a few kilobytes.
+level, what an env step reads of one wide nadir *level view* rendered from that level's
+altitude above the DEM centre, on the lattice of one pixel in ``f x f``
+(``f = image_size / obs_size``): the observation blocks, the surface points, BICNet's maps and
+the labels at the lattice pixels, and summed-area tables for the visibility ratio and the mean
+depth; per scene the ALHAT truth at DEM resolution, bit-packed. :class:`ReplaySource` serves
+the view at level ``k`` centred on ``center_xy`` as the ``S x S`` crop of the level view whose
+centre pixel is the lattice pixel that sees the ground nearest ``center_xy``; crop origins are
+multiples of ``f``, so the observation is a slice of the stored blocks and every grid-cell
+centre is a stored pixel. A scene is one file mapped once; a view's arrays are read-only
+slices of it (no copy unless padded).
 
 The approximation (see ``docs/replay.md``): an off-centre crop sees the ground slightly
-obliquely, from a camera above the DEM centre rather than above ``center_xy``, and BICNet saw
-a larger context than the live view; ``tests/test_replay.py`` measures the agreement.
+obliquely, from a camera above the DEM centre rather than above ``center_xy``; BICNet saw a
+larger context than the live view; and the view's centre is the lattice pixel nearest the aim
+(at most ``f / 2`` px off per axis). ``tests/test_replay.py`` measures the agreement.
 """
 
 from __future__ import annotations
@@ -28,35 +32,32 @@ from typing import Any
 
 import numpy as np
 
-from hd_gym.envs.observation import (
-    LN2,
-    OBS_PAD,
-    crop_observation,
-    crop_window,
-    pad_observation,
-    table_shape,
-)
+from hd_gym.envs import truth
+from hd_gym.envs.observation import LN2, OBS_PAD, crop_lattice, pad_observation
 from hd_gym.envs.precompute import (
     ARRAYS_FILE,
     FORMAT,
     LEVEL_ARRAYS,
+    OLD_FORMATS,
     ReplayConfig,
     checkpoint_sha256,
 )
 from hd_gym.envs.source import EpisodeScene, View
 from hd_gym.files import npz_layout
 
-__all__ = ["LN2", "ReplaySource", "ReplayWarning", "crop_window"]
+__all__ = ["LN2", "ReplaySource", "ReplayWarning"]
 
-# what a pixel outside the level view holds
-PAD = {"image": OBS_PAD[0], "prob_safe": OBS_PAD[1], "entropy": OBS_PAD[2], "mutual_info": 0.0,
-       "label": 255, "points": np.nan, "valid": False}  # fmt: skip
+# what a lattice entry outside the level view holds
+PAD = {"prob_safe": OBS_PAD[1], "entropy": OBS_PAD[2], "mutual_info": 0.0, "label": 255,
+       "points": np.nan}  # fmt: skip
 CACHE_MB = 256.0  # scenes kept mapped (by file size): switching to one costs nothing
-_VIEW_ARRAYS = ("image", "prob_safe", "entropy", "mutual_info", "label", "points", "valid")
+_SEARCH = 4  # half-width (lattice entries) of the window searched for a view centre
 # the settings that must equal the store's (the reach may be smaller than the store's)
-_MATCH = ("image_size", "descent_steps", "hazard_mode", "camera", "renderer", "extent_m",
-          "resolution_m", "mc_samples", "sun_incidence_deg")  # fmt: skip
+_MATCH = ("image_size", "obs_size", "grid_size", "descent_steps", "hazard_mode", "camera",
+          "renderer", "extent_m", "resolution_m", "mc_samples",
+          "sun_incidence_deg")  # fmt: skip
 _CLI_FLAG = {"image_size": "--image-size", "obs_size": "--obs-size",
+             "grid_size": "--grid-size",
              "descent_steps": "--descent-steps", "hazard_mode": "--hazard-mode",
              "mc_samples": "--mc-samples",
              "extent_m": "--extent", "resolution_m": "--resolution", "camera": "--camera",
@@ -68,41 +69,27 @@ class ReplayWarning(UserWarning):
     """A stored scene could not be read and is skipped."""
 
 
-def _dtypes(m: int, factor: int | None) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Shape and dtype of each stored array of an M x M level view (``factor``: obs tables)."""
+def _dtypes(q: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Shape and dtype of each stored array of a level view of Q x Q lattice entries."""
     f32, u8 = np.dtype(np.float32), np.dtype(np.uint8)
-    out = {"image": ((m, m), u8), "prob_safe": ((m, m), f32), "entropy": ((m, m), f32),
-           "mutual_info": ((m, m), f32), "label": ((m, m), u8), "points": ((m, m, 3), f32),
-           "valid": ((m, m), np.dtype(bool)),
-           "lit_sum": ((m + 1, m + 1), np.dtype(np.int32))}  # fmt: skip
-    if factor is not None:
-        out["obs"] = (table_shape(m, factor), u8)
-    return out
+    return {"obs": ((q, q, 4), u8), "points": ((q, q, 2), f32), "prob_safe": ((q, q), f32),
+            "entropy": ((q, q), f32), "mutual_info": ((q, q), np.dtype(np.float16)),
+            "label": ((q, q), u8), "counts": ((q + 1, q + 1, 2), np.dtype(np.int32)),
+            "depth_sum": ((q + 1, q + 1), np.dtype(np.float64))}  # fmt: skip
 
 
-def _crop(a: dict[str, np.ndarray], r0: int, c0: int, s: int) -> tuple[dict, bool]:
-    """The ``s x s`` crop at (r0, c0) of every view array: slices, or padded copies."""
-    m = a["image"].shape[0]
-    if 0 <= r0 and r0 + s <= m and 0 <= c0 and c0 + s <= m:
-        return {n: a[n][r0 : r0 + s, c0 : c0 + s] for n in _VIEW_ARRAYS}, False
-    ra, rb, rc, rd = crop_window(r0, s, m)
-    ca, cb, cc, cd = crop_window(c0, s, m)
-    out = {}
-    for n in _VIEW_ARRAYS:
-        src = a[n]
-        buf = np.full((s, s) + src.shape[2:], PAD[n], src.dtype)
-        if ra < rb and ca < cb:
-            buf[rc:rd, cc:cd] = src[ra:rb, ca:cb]
-        buf.flags.writeable = False
-        out[n] = buf
-    return out, True
+def _box(sat: np.ndarray, i0: int, j0: int, n: int) -> np.ndarray:
+    """Sum over the entries [i0, i0 + n) x [j0, j0 + n) (clipped) of a summed-area table."""
+    q = sat.shape[0] - 1
+    ra, rb = min(max(i0, 0), q), min(max(i0 + n, 0), q)
+    ca, cb = min(max(j0, 0), q), min(max(j0 + n, 0), q)
+    return sat[rb, cb] - sat[ra, cb] - sat[rb, ca] + sat[ra, ca]
 
 
 @dataclass(eq=False)
 class _Level:
     arrays: dict[str, np.ndarray]
-    obs: np.ndarray | None  # phase tables (f, f, Q, Q, 3) uint8, when served
-    size: int
+    size: int  # M, pixels of the level view
     gsd_m: float
     focal_px: float
     position: tuple[float, float, float]
@@ -114,11 +101,9 @@ class _Scene:
     name: str
     meta: dict
     levels: list[_Level]
-    safe: np.ndarray
-    elevation: np.ndarray
-    x0: float
-    y0: float
-    resolution: float
+    truth: truth.TruthMap
+    coarse_z: np.ndarray
+    coarse_cells: int
     center_z: float
 
 
@@ -136,19 +121,18 @@ class ReplaySource:
 
     ``config`` is the env config (:func:`hd_gym.envs.config.make_config` dict, or any mapping /
     object with the same keys). FileNotFoundError for a missing store or manifest, ValueError
-    for another format, an incomplete store, or settings that differ from the store's. A scene
-    whose files do not read is skipped with a :class:`ReplayWarning` and counted in
-    :attr:`skipped_scenes` (reasons in :attr:`skipped`). ``view`` arrays are read-only.
-    The most recently used scenes stay mapped up to ``cache_mb`` MiB of files (at least
-    one), which bounds the resident memory the maps can add. ``rescale=True`` resamples
-    (nearest neighbour) each view to the live GSD where the terrain under the view centre is
-    higher or lower than under the level camera, instead of a pure crop (slower; copies).
+    for another format, an incomplete store, or settings that differ from the store's (the
+    terrain version, the ALHAT parameters and the checkpoint included). A scene whose file
+    does not read is skipped with a :class:`ReplayWarning` and counted in
+    :attr:`skipped_scenes` (reasons in :attr:`skipped`). ``view`` arrays are read-only and on
+    the store's lattice (``View.stride``, ``View.offset``). The most recently used scenes stay
+    mapped up to ``cache_mb`` MiB of files (at least one), which bounds the resident memory the
+    maps can add.
     """
 
     def __init__(self, directory: str | os.PathLike[str], *, config: Any,
-                 cache_mb: float = CACHE_MB, rescale: bool = False) -> None:  # fmt: skip
+                 cache_mb: float = CACHE_MB) -> None:  # fmt: skip
         self.root = Path(directory)
-        self.rescale = bool(rescale)
         self.config = ReplayConfig.from_config(config)
         sites = _sites_of(config)
         self._hint = _precompute_hint(self.root, self.config, sites)
@@ -167,9 +151,11 @@ class ReplaySource:
         except (OSError, ValueError) as exc:
             raise ValueError(f"unreadable replay manifest {mpath}: {exc}") from exc
         if self.manifest.get("format") != FORMAT:
+            old = self.manifest.get("format") in OLD_FORMATS
             raise ValueError(
-                f"{self.root} holds format {self.manifest.get('format')!r}, not {FORMAT!r}: "
-                f"precompute a new store with `{self._hint}`"
+                f"{self.root} holds format {self.manifest.get('format')!r}, not {FORMAT!r}"
+                + (" (an older, full-resolution store)" if old else "")
+                + f": precompute a new store with `{self._hint}`"
             )
         rows = self.manifest.get("scenes", [])
         if not self.manifest.get("complete"):
@@ -182,15 +168,8 @@ class ReplaySource:
         stored = self.manifest["config"]
         self._check_config(stored, sites)
         self.entropy_threshold = float(stored["entropy_threshold"])
-        stored_cfg = ReplayConfig.from_config(stored)
-        self._factor = stored_cfg.obs_factor  # the store's observation tables, if any
-        #: Whether views carry their observation maps from the store's tables (the env's
-        #: obs_size is the store's and divides image_size); else the env area-averages the
-        #: view's maps every step (same result, slower).
-        self.precomputed_obs = (self._factor is not None and not self.rescale
-                                and self.config.obs_size == stored_cfg.obs_size)  # fmt: skip
-        self._obs_size = self.config.obs_size
-        self._obs_pad = pad_observation(self._factor or 1, OBS_PAD)
+        self.stride, self.offset = self.config.lattice
+        self._obs_pad = pad_observation(self.stride)
         self.skipped: dict[str, str] = {}
         self.cache_bytes = int(cache_mb * 2**20)
         self._cache: OrderedDict[str, _Scene] = OrderedDict()
@@ -223,8 +202,13 @@ class ReplaySource:
 
     @property
     def scene_names(self) -> list[str]:
-        """The scenes this source draws from."""
+        """The scenes this source draws from, in store order."""
         return [r["name"] for r in self._rows]
+
+    @property
+    def scene_rows(self) -> list[dict]:
+        """The manifest rows (site, index, terrain seed, sun, name) of :attr:`scene_names`."""
+        return [dict(r) for r in self._rows]
 
     def _skip(self, name: str, reason: str) -> None:
         self.skipped[name] = reason
@@ -257,6 +241,19 @@ class ReplaySource:
         if cfg.reach_m > reach + 1e-9:
             bad.append(f"start_jitter_m + divert_budget_m = {cfg.reach_m} m in the config but "
                        f"the store covers {reach} m")  # fmt: skip
+        from hd_gym.terrain import TERRAIN_VERSION
+
+        if stored.get("terrain_version") != TERRAIN_VERSION:
+            bad.append(
+                f"terrain_version={stored.get('terrain_version')!r} in the store but "
+                f"{TERRAIN_VERSION!r} in this code (the terrain generator changed)"
+            )
+        if stored.get("hazard_params") != cfg.hazard_params():
+            theirs_hp, ours_hp = stored.get("hazard_params") or {}, cfg.hazard_params()
+            diff = [f"{k}={theirs_hp.get(k)!r} vs {ours_hp.get(k)!r}"
+                    for k in sorted(set(theirs_hp) | set(ours_hp))
+                    if theirs_hp.get(k) != ours_hp.get(k)]  # fmt: skip
+            bad.append("ALHAT parameters differ (store vs config): " + ", ".join(diff))
         missing = [s for s in sites if s not in self.manifest["arguments"]["sites"]]
         if missing:
             bad.append(f"sites {missing} are not in the store "
@@ -289,15 +286,22 @@ class ReplaySource:
             meta = json.loads((d / "scene.json").read_text())
             layout = npz_layout(d / ARRAYS_FILE)
             h, w = meta["dem"]["shape"]
-            want = {"safe": ((h, w), np.dtype(np.uint8)),
-                    "elevation": ((h, w), np.dtype(np.float32))}  # fmt: skip
+            cc = int(meta["coarse_cells"])
+            wb = -(-w // 8)
+            want = {"safe_bits": ((h, wb), np.dtype(np.uint8)),
+                    "valid_bits": ((h, wb), np.dtype(np.uint8)),
+                    "coarse_z": ((-(-h // cc), -(-w // cc)), np.dtype(np.float32))}  # fmt: skip
             if len(meta["levels"]) != self.config.descent_steps:
                 return f"{len(meta['levels'])} levels, expected {self.config.descent_steps}"
+            if (meta["lattice"]["stride"], meta["lattice"]["offset"]) != self.config.lattice:
+                return f"lattice {meta['lattice']}, expected {self.config.lattice}"
             for k, lv in enumerate(meta["levels"]):
                 m = int(lv["size"])
-                if m < self.config.image_size:
-                    return f"level {k} is {m} px, smaller than a view"
-                want.update({f"level{k}/{n}": v for n, v in _dtypes(m, self._factor).items()})
+                if m < self.config.image_size or m % self.config.lattice[0]:
+                    return f"level {k} is {m} px: smaller than a view or not whole blocks"
+                want.update(
+                    {f"level{k}/{n}": v for n, v in _dtypes(m // self.config.lattice[0]).items()}
+                )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             return f"{type(exc).__name__}: {exc}"
         for name, (shape, dtype) in want.items():
@@ -323,13 +327,20 @@ class ReplaySource:
         levels = []
         for k, lv in enumerate(meta["levels"]):
             arrays = {n: arr(f"level{k}/{n}") for n in LEVEL_ARRAYS}
-            obs = arr(f"level{k}/obs") if self.precomputed_obs else None
-            levels.append(_Level(arrays, obs, int(lv["size"]), float(lv["gsd_m"]),
+            levels.append(_Level(arrays, int(lv["size"]), float(lv["gsd_m"]),
                                  float(lv["focal_px"]), tuple(lv["position"]),
                                  tuple(tuple(r) for r in lv["rotation"])))  # fmt: skip
         dem = meta["dem"]
-        return _Scene(row["name"], meta, levels, arr("safe"), arr("elevation"),
-                      float(dem["x0"]), float(dem["y0"]), float(dem["resolution"]),
+        w = int(dem["shape"][1])
+        tm = truth.TruthMap.packed(
+            arr("safe_bits"),
+            arr("valid_bits"),
+            w,
+            float(dem["x0"]),
+            float(dem["y0"]),
+            float(dem["resolution"]),
+        )
+        return _Scene(row["name"], meta, levels, tm, arr("coarse_z"), int(meta["coarse_cells"]),
                       float(meta["center_z"]))  # fmt: skip
 
     def _get(self, row: dict) -> _Scene:
@@ -356,21 +367,50 @@ class ReplaySource:
             self._scene = self._get(self._current)
         return self._scene
 
+    @property
+    def truth(self) -> truth.TruthMap:
+        """The current scene's ALHAT truth at DEM resolution."""
+        return self.scene.truth
+
     # ---------------------------------------------------------------- protocol
 
-    def new_scene(self, rng: np.random.Generator) -> EpisodeScene:
-        """A stored scene of the configured sites (uniform) and a jittered start point."""
+    def _row_of(self, scene: Any) -> dict:
+        """The stored row a forced ``scene`` names: a name, an index, or a draw's dict."""
+        if isinstance(scene, (int, np.integer)) and not isinstance(scene, bool):
+            return self._rows[int(scene) % len(self._rows)]
+        name = scene.get("name") if isinstance(scene, dict) else str(scene)
+        for r in self._rows:
+            if r["name"] == name:
+                if isinstance(scene, dict) and "scene_seed" in scene and int(
+                        scene["scene_seed"]) != int(r["scene_seed"]):  # fmt: skip
+                    raise ValueError(
+                        f"scene {name}: terrain seed {scene['scene_seed']} asked "
+                        f"for, {r['scene_seed']} stored in {self.root}"
+                    )
+                return r
+        raise ValueError(
+            f"scene {name!r} is not in replay store {self.root} (sites "
+            f"{sorted({r['site'] for r in self._rows})}); see scene_names"
+        )
+
+    def new_scene(self, rng: np.random.Generator, scene: Any = None) -> EpisodeScene:
+        """A stored scene of the configured sites (uniform, or the one ``scene`` names: a
+        scene name, an index into :attr:`scene_names` or a dict with a ``name``) and a
+        jittered start point."""
         while True:
-            row = self._rows[int(rng.integers(len(self._rows)))]
+            row = self._row_of(scene) if scene is not None else self._rows[
+                int(rng.integers(len(self._rows)))]  # fmt: skip
             try:
                 self._scene = self._get(row)
                 break
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 self._rows.remove(row)
                 self._skip(row["name"], f"{type(exc).__name__}: {exc}")
-                if not self._rows:
+                if not self._rows or scene is not None:
                     raise RuntimeError(
                         f"no readable scene left in replay store {self.root}"
+                        if not self._rows
+                        else f"replay scene {row['name']} does not read"
                     ) from exc
         self._current = row
         j = self.config.start_jitter_m
@@ -379,19 +419,46 @@ class ReplaySource:
             site=row["site"], scene_seed=int(row["scene_seed"]),
             sun_incidence_deg=float(row["sun_incidence_deg"]),
             sun_azimuth_deg=float(row["sun_azimuth_deg"]),
-            start_xy=np.asarray(start, np.float64), meta={"replay_scene": row["name"]},
+            start_xy=np.asarray(start, np.float64),
+            meta={"replay_scene": row["name"], "scene_index": int(row["index"])},
         )  # fmt: skip
         return self.episode
 
     def _height(self, sc: _Scene, x: float, y: float) -> float:
-        j = math.floor((x - sc.x0) / sc.resolution + 0.5)
-        i = math.floor((y - sc.y0) / sc.resolution + 0.5)
-        h, w = sc.elevation.shape
+        """Block-mean DEM height around (x, y) (the DEM centre's height off the map)."""
+        t, c = sc.truth, sc.coarse_cells
+        j = math.floor((x - t.x0) / t.resolution + 0.5) // c
+        i = math.floor((y - t.y0) / t.resolution + 0.5) // c
+        h, w = sc.coarse_z.shape
         if 0 <= i < h and 0 <= j < w:
-            z = float(sc.elevation[i, j])
+            z = float(sc.coarse_z[i, j])
             if math.isfinite(z):
                 return z
         return sc.center_z
+
+    def _centre_entry(self, lv: _Level, x: float, y: float, guess: tuple[float, float]
+                      ) -> tuple[int, int]:  # fmt: skip
+        """The lattice entry whose surface point is nearest (x, y), searched around ``guess``
+        (fractional entry coordinates) and widened while the best lies on the window's edge."""
+        pts = lv.arrays["points"]
+        q = pts.shape[0]
+        half = _SEARCH
+        while True:
+            last = max(q - 2 * half - 1, 0)  # a guess off the view: the full window at its edge
+            i0 = min(max(int(round(guess[0])) - half, 0), last)
+            j0 = min(max(int(round(guess[1])) - half, 0), last)
+            i1, j1 = min(i0 + 2 * half + 1, q), min(j0 + 2 * half + 1, q)
+            win = pts[i0:i1, j0:j1]
+            with np.errstate(invalid="ignore"):
+                d = (win[..., 0] - np.float32(x)) ** 2 + (win[..., 1] - np.float32(y)) ** 2
+            d = np.where(np.isfinite(d), d, np.inf)
+            k = int(np.argmin(d))
+            a, b = i0 + k // d.shape[1], j0 + k % d.shape[1]
+            edge = (a in (i0, i1 - 1) and 0 < a < q - 1) or (b in (j0, j1 - 1) and 0 < b < q - 1)
+            whole = i0 == 0 and j0 == 0 and i1 == q and j1 == q
+            if whole or (np.isfinite(d.flat[k]) and not edge):
+                return a, b
+            half *= 4
 
     def view(self, level: int, center_xy: np.ndarray, rng: np.random.Generator) -> View:
         """The ``image_size`` crop of the level view around ``center_xy`` (``rng`` unused)."""
@@ -409,74 +476,37 @@ class ReplaySource:
         xc = r00 * dx + r10 * dy + r20 * dz  # camera coordinates: R^T (p - position)
         yc = r01 * dx + r11 * dy + r21 * dz
         zc = r02 * dx + r12 * dy + r22 * dz
-        s, m = self.config.image_size, lv.size
-        c = 0.5 * (m - 1)
-        half = 0.5 * (s - 1)
-        a = lv.arrays
+        f, o = self.stride, self.offset
+        s, n = self.config.image_size, self.config.obs_size
+        c = 0.5 * (lv.size - 1)
         u, v = lv.focal_px * xc / zc + c, lv.focal_px * yc / zc + c
-        obs = None
-        meta = {"replay_scene": sc.name, "crop_off_nadir_deg":
-                math.degrees(math.atan2(math.hypot(xc, yc), zc))}  # fmt: skip
-        ratio = lv.gsd_m * lv.focal_px / zc  # live GSD over the level view's GSD at the centre
-        if self.rescale and abs(ratio - 1.0) * s > 0.5:
-            out, win = self._resampled(a, u, v, ratio, s)
-            gsd, alt = lv.gsd_m, lv.gsd_m * lv.focal_px
-            meta.update(scale=ratio, padded=True)
-        else:
-            c0 = math.floor(u - half + 0.5)
-            r0 = math.floor(v - half + 0.5)
-            out, padded = _crop(a, r0, c0, s)
-            win, gsd, alt = (r0, c0, s), zc / lv.focal_px, zc
-            meta.update(crop_origin_rc=(r0, c0), padded=padded)
-            if lv.obs is not None:
-                obs = crop_observation(lv.obs, r0, c0, self._obs_size, self._obs_pad)
-        r0, c0, w = win
-        ls = a["lit_sum"]
-        ra, rb = min(max(r0, 0), m), min(max(r0 + w, 0), m)
-        ca, cb = min(max(c0, 0), m), min(max(c0 + w, 0), m)
-        lit = int(ls[rb, cb]) - int(ls[ra, cb]) - int(ls[rb, ca]) + int(ls[ra, ca])
+        a, b = self._centre_entry(lv, x, y, ((v - o) / f, (u - o) / f))
+        # the crop whose centre pixel s // 2 is entry (a, b): entries [a - h, a - h + n)
+        h = (s // 2 - o) // f
+        i0, j0 = a - h, b - h
+        arr = lv.arrays
+        crop = {k: crop_lattice(arr[k], i0, j0, n, PAD[k]) for k in PAD}
+        obs = crop_lattice(arr["obs"], i0, j0, n, self._obs_pad)
+        lit, seen = (int(t) for t in _box(arr["counts"], i0, j0, n))
+        depth = float(_box(arr["depth_sum"], i0, j0, n))
+        mean_depth = depth / seen if seen else math.nan  # the live definition (mean z-depth)
+        points = crop["points"]
+        valid = np.isfinite(points[..., 0])
+        meta = {"replay_scene": sc.name, "crop_origin_rc": (f * i0, f * j0),
+                "crop_off_nadir_deg": math.degrees(math.atan2(math.hypot(xc, yc), zc)),
+                "padded": not (0 <= i0 and i0 + n <= arr["obs"].shape[0] and 0 <= j0
+                               and j0 + n <= arr["obs"].shape[1])}  # fmt: skip
         return View(
-            image=out["image"], prob_safe=out["prob_safe"], entropy=out["entropy"],
-            mutual_info=out["mutual_info"], label=out["label"], points=out["points"],
-            valid=out["valid"], center_xy=np.array([x, y]), level=int(level),
-            gsd_m=gsd, altitude_m=alt, viewing_angle_deg=0.0,
-            visibility_ratio=min(lit / (w * w), 1.0), meta=meta, obs=obs,
+            image=obs[..., 0], prob_safe=crop["prob_safe"], entropy=crop["entropy"],
+            mutual_info=crop["mutual_info"], label=crop["label"], points=points,
+            valid=valid, center_xy=np.array([x, y]), level=int(level),
+            gsd_m=mean_depth / lv.focal_px, altitude_m=mean_depth, viewing_angle_deg=0.0,
+            visibility_ratio=min(lit / (s * s), 1.0), meta=meta, obs=obs, stride=f, offset=o,
         )  # fmt: skip
-
-    @staticmethod
-    def _resampled(a: dict[str, np.ndarray], u: float, v: float, ratio: float,
-                   s: int) -> tuple[dict[str, np.ndarray], tuple[int, int, int]]:  # fmt: skip
-        """Nearest-neighbour resampling of the level view to the live GSD around (u, v)."""
-        import cv2
-
-        half = 0.5 * (s - 1)
-        warp = np.array([[ratio, 0.0, u - ratio * half], [0.0, ratio, v - ratio * half]])
-        flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-        out = {}
-        for n in _VIEW_ARRAYS:
-            src = a[n].view(np.uint8) if n == "valid" else a[n]
-            pad = float(PAD[n])
-            got = cv2.warpAffine(src, warp, (s, s), flags=flags, borderMode=cv2.BORDER_CONSTANT,
-                                 borderValue=(pad, pad, pad, pad))  # fmt: skip
-            got = got.view(bool) if n == "valid" else got
-            got.flags.writeable = False
-            out[n] = got
-        w = round(s * ratio)
-        return out, (math.floor(v - 0.5 * (w - 1) + 0.5), math.floor(u - 0.5 * (w - 1) + 0.5), w)
 
     def safe_at(self, xy: np.ndarray) -> bool | None:
         """Stored ALHAT truth at the DEM cell nearest ``xy`` (None off the map / invalid)."""
-        sc = self.scene
-        x, y = float(xy[0]), float(xy[1])
-        if not (math.isfinite(x) and math.isfinite(y)):
-            return None
-        j = math.floor((x - sc.x0) / sc.resolution + 0.5)
-        i = math.floor((y - sc.y0) / sc.resolution + 0.5)
-        h, w = sc.safe.shape
-        if not (0 <= i < h and 0 <= j < w):
-            return None
-        v = int(sc.safe[i, j])
-        return None if v == 255 else bool(v)
+        return self.scene.truth.safe_at(np.asarray(xy, np.float64).reshape(2))
 
     def close(self) -> None:
         """Unmap every mapped scene."""

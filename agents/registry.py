@@ -38,14 +38,18 @@ MODEL_PREFIXES = ("ppo", "maskable-ppo")
 
 
 def make_bennu_env(env_id: str = "BennuHD-v0", **kwargs: Any) -> Any:
-    """``gym.make(env_id, config=kwargs)`` with a TimeLimit that fits ``descent_steps``."""
+    """``gym.make(env_id, config=kwargs)``.
+
+    No TimeLimit: every episode ends by termination at touchdown after ``descent_steps``
+    decisions, and a TimeLimit of that length would also flag the touchdown step as
+    truncated (value bootstrapping on a terminal state).
+    """
     import gymnasium as gym
 
     import hd_gym  # noqa: F401 - registers the BennuHD envs
 
-    steps = int(kwargs.get("descent_steps", 3))
     # config keys go in ``config=``: ``source`` as a keyword would name the env's ViewSource
-    return gym.make(env_id, max_episode_steps=max(steps, 1), config=dict(kwargs))
+    return gym.make(env_id, config=dict(kwargs))
 
 
 def require_sb3_contrib() -> None:

@@ -11,9 +11,11 @@ and :func:`agents.benchmark.run_benchmark` treat them exactly like trained polic
   mean filter of radius ``lander radius + k * nav_sigma``, minus a divert-distance penalty,
   ties broken towards the current aim (the image centre). Works from the observation alone.
 - :class:`RandomSelector`: uniform over the allowed cells (seeded).
-- :class:`NadirSelector`: the centre cell, i.e. no divert.
-- :class:`OracleSelector`: the same scoring on the *true* safety map
-  (``env.unwrapped.ground_truth()``): the upper bound.
+- :class:`NadirSelector`: the hold cell ``(G // 2, G // 2)``, which keeps the current aim: no
+  divert at any level.
+- :class:`OracleSelector`: the upper bound for the same action set: the allowed action whose
+  aim point has the highest probability of a truly safe touchdown under the env's navigation
+  dispersion, from the full-resolution ALHAT truth (``env.action_expected_safety()``).
 
 Action masks: pass ``action_masks=`` to :meth:`Selector.predict` (one ``(G*G,)`` bool array or
 a batch of them), or :meth:`Selector.bind` the selector to an env (a gymnasium env or an SB3
@@ -145,7 +147,8 @@ def cell_centres_px(
 
     The env's cell centre is the full-resolution pixel ``r * (S // G) + (S // G) // 2`` of the
     ``image_size`` S image; on a map of another ``size`` (the INTER_AREA-downsampled
-    observation) that pixel lies at ``(p + 0.5) * size / S - 0.5``.
+    observation) that pixel lies at ``(p + 0.5) * size / S - 0.5``. The hold cell
+    ``(G // 2, G // 2)`` aims at the view centre, ``(size - 1) / 2``.
     """
     s = int(image_size) if image_size else int(size)
     cell = s // grid_size
@@ -153,6 +156,8 @@ def cell_centres_px(
     centre = (full + 0.5) * size / s - 0.5
     rows, cols = np.meshgrid(centre, centre, indexing="ij")
     rows, cols = rows.ravel(), cols.ravel()
+    hold = (grid_size // 2) * grid_size + grid_size // 2
+    rows[hold] = cols[hold] = (size - 1) / 2.0
     rows.flags.writeable = cols.flags.writeable = False  # cached: shared by every call
     return rows, cols
 
@@ -480,27 +485,28 @@ class NadirSelector(Selector):
 
 
 class OracleSelector(Selector):
-    """The upper bound: the best allowed cell of the *true* safety map.
+    """The upper bound for the same action set: it knows the truth and the dispersion.
 
-    Reads ``ground_truth()`` of the bound env (uint8 1 safe / 0 unsafe / 255 none at image
-    resolution), filters ``label == 1`` by the same footprint as :class:`GreedySelector` (in
-    image pixels: ``footprint_m / gsd_m``) and scores cells like it. Must be bound to an env.
+    Scores every action by ``env.action_expected_safety()``: the probability that a touchdown
+    aimed where that action aims (after the env's mask correction and budget clamp) lands on a
+    truly safe DEM cell under the env's Gaussian navigation error, from the full-resolution
+    ALHAT truth. At the last decision that is the best any policy with this action set can do
+    in expectation; before it, the oracle is greedy in the same quantity (the view it diverts
+    to is centred on its choice). Ties go to the smaller divert. Must be bound to an env.
     """
 
     name = "oracle"
 
-    def __init__(self, footprint: str = "min", divert_weight: float = 0.005, **kw: Any) -> None:
-        if footprint not in ("min", "mean"):
-            raise ValueError(f"footprint must be 'min' or 'mean', got {footprint!r}")
+    def __init__(self, divert_weight: float = 0.0, **kw: Any) -> None:
         super().__init__(divert_weight=divert_weight, **kw)
-        self.footprint = footprint
         self._truth: list[np.ndarray] | None = None
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True,
                 action_masks=None):  # fmt: skip
         if self.env is None:
             raise RuntimeError("OracleSelector needs an env: make_agent('oracle', env=env)")
-        self._truth = [np.asarray(t) for t in _env_call(self.env, "ground_truth")]
+        self._truth = [np.asarray(t, np.float64) for t in
+                       _env_call(self.env, "action_expected_safety")]  # fmt: skip
         try:
             return super().predict(observation, state, episode_start, deterministic, action_masks)
         finally:
@@ -508,18 +514,8 @@ class OracleSelector(Selector):
 
     def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
         assert self._truth is not None
-        label = self._truth[index]
-        safe = (label == 1).astype(np.float32)
-        g = self.grid_size
-        gsd = float(state_value(obs["state"], "gsd_m"))
-        radius_px = self.footprint_m / max(gsd, 1e-9)
-        rows, cols = cell_centres_px(g, safe.shape[0], safe.shape[0])
-        mean = _sample(footprint_filter(safe, radius_px, "mean"), rows, cols)
-        if self.footprint == "min":
-            score = _sample(footprint_filter(safe, radius_px, "min"), rows, cols) + 0.1 * mean
-        else:
-            score = mean
-        return score - self.divert_weight * self.divert_m(obs, g)
+        score = self._truth[index]
+        return score - self.divert_weight * self.divert_m(obs, self.grid_size)
 
 
 def batch_observations(observations: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:

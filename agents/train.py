@@ -3,9 +3,11 @@
 PPO (``algo="ppo"``) or, when sb3-contrib is installed, MaskablePPO (``"maskable-ppo"``, the
 env's ``action_masks()`` through sb3-contrib's ``ActionMasker``) with ``MultiInputPolicy`` and
 :class:`agents.policy.BennuFeatures`. Training envs draw the training sites (Nightingale,
-Kingfisher, Osprey by default) in ``envs`` worker processes (``SubprocVecEnv``;
-``DummyVecEnv`` when ``envs == 1``); an ``EvalCallback`` scores the deterministic policy on the
-held-out site (Sandpiper) and keeps ``best_model.zip``. Use the replay source
+Kingfisher by default: the protocol's train split, :mod:`hd_gym.protocol`) in ``envs`` worker
+processes (``SubprocVecEnv``; ``DummyVecEnv`` when ``envs == 1``); an ``EvalCallback`` scores
+the deterministic policy on the validation site (Osprey) and keeps ``best_model.zip``, the
+checkpoint chosen on validation. The test site (Sandpiper) is never seen in training; the
+evaluation site must not be a test site (ValueError). Use the replay source
 (``env_kwargs={"source": "replay", "replay_dir": DIR}``, from ``bennu-hd precompute``): the
 live source renders and runs BICNet for every view.
 
@@ -41,8 +43,8 @@ __all__ = [
 ]
 
 ALGOS = ("ppo", "maskable-ppo")
-TRAIN_SITES = ("nightingale", "kingfisher", "osprey")
-EVAL_SITE = "sandpiper"
+TRAIN_SITES = ("nightingale", "kingfisher")  # the protocol's train split
+EVAL_SITE = "osprey"  # the protocol's validation split
 PPO_DEFAULTS: dict[str, Any] = {
     "learning_rate": 3e-4,
     "n_steps": 128,
@@ -255,6 +257,7 @@ def train_policy(
     env_id: str = "BennuHD-v0",
     make_env: Callable[..., Any] | None = None,
     verbose: int = 0,
+    allow_test_sites: bool = False,
 ) -> TrainResult:
     """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
 
@@ -286,6 +289,16 @@ def train_policy(
     train_kw.setdefault("sites", tuple(train_sites))
     eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
         **train_kw, "sites": (eval_site,)}  # fmt: skip
+    from hd_gym.protocol import DEFAULT_SPLITS
+
+    test_sites = set(DEFAULT_SPLITS["test"].sites)
+    for label, kw in (("evaluation", eval_kw), ("training", train_kw)):
+        used = set(kw.get("sites") or ())
+        if used & test_sites and not allow_test_sites:
+            raise ValueError(f"the {label} env uses the test site(s) {sorted(used & test_sites)}: "
+                             "checkpoints are chosen on the validation split (osprey) and the "
+                             "test site is only benchmarked (docs/benchmark.md); pass "
+                             "allow_test_sites=True for another protocol")  # fmt: skip
 
     hp = {**PPO_DEFAULTS, **dict(algo_kwargs or {})}
     hp["n_steps"] = int(max(8, min(int(hp["n_steps"]), math.ceil(steps / envs))))

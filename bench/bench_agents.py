@@ -3,7 +3,8 @@
     python bench/bench_agents.py [--obs-size 64] [--grid-size 16] [--image-size 256] [--repeats 200]
 
 Prints the median time per decision (ms) of each selector on a synthetic observation of the
-default env's shape (the oracle on a full-resolution label map), of a batch of 8, and of the
+default env's shape (the oracle including the expected safety of all 256 actions on a
+1024 x 1024 truth map), of a batch of 8, and of the
 PPO features extractor + policy forward pass (CPU) for batches of 1 and 64.
 """
 
@@ -27,14 +28,20 @@ from agents.selectors import (
 
 
 class _TruthEnv:
-    """Just enough env for the oracle: a label map and a config."""
+    """Just enough env for the oracle: a config and every action's expected safety, computed
+    like the env's (a 1024 x 1024 truth map, the default 0.3 m dispersion)."""
 
     def __init__(self, label: np.ndarray, grid_size: int, image_size: int) -> None:
-        self.label = label
+        from hd_gym.envs.truth import TruthMap
+
+        rng = np.random.default_rng(1)
+        self.truth = TruthMap(rng.random((1024, 1024)) < 0.5, np.ones((1024, 1024), bool),
+                              -25.6, -25.6, 0.05)  # fmt: skip
+        self.targets = rng.uniform(-10, 10, (grid_size * grid_size, 2))
         self.config = {"grid_size": grid_size, "image_size": image_size, "nav_sigma_m": 0.3}
 
-    def ground_truth(self) -> np.ndarray:
-        return self.label
+    def action_expected_safety(self) -> np.ndarray:
+        return self.truth.expected_safety(self.targets, self.config["nav_sigma_m"])
 
     def action_masks(self) -> np.ndarray:
         g = self.config["grid_size"]

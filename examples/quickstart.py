@@ -31,9 +31,7 @@ def main() -> None:
     args = ap.parse_args()
 
     config = dict(QUICK_CONFIG) if args.quick else {}
-    steps = int(config.get("descent_steps", 3))
-    env = gym.make("BennuHD-v0", render_mode="rgb_array", max_episode_steps=steps,
-                   sites=(args.site,), **config)  # fmt: skip
+    env = gym.make("BennuHD-v0", render_mode="rgb_array", sites=(args.site,), **config)
     agent = make_agent(args.agent, env=env)
 
     obs, info = env.reset(seed=args.seed)

@@ -1,8 +1,9 @@
-"""Tests of the agents package: selectors, the SB3 interface, training and the benchmark.
+"""Tests of the agents package: selectors, the SB3 interface and training.
 
-Selectors are tested on hand-made observations; training and most benchmark mechanics on a
-small fake env with the real env's spaces and info keys (fast); one test runs the benchmark
-on a tiny real ``BennuHD-v0`` (live source).
+Selectors are tested on hand-made observations; training on a small fake env with the real
+env's spaces and info keys (fast); the nadir and oracle selectors also on a tiny real
+``BennuHD-v0`` (live source, ``QUICK_CONFIG``). The benchmark has its own tests
+(``tests/test_benchmark.py``).
 """
 
 from __future__ import annotations
@@ -24,23 +25,17 @@ from agents import (
     make_agent,
     parse_agent_list,
 )
-from agents.benchmark import (
-    run_benchmark,
-    summarize,
-    wilson_interval,
-    write_examples_png,
-    write_json,
-    write_markdown,
-)
+from agents.registry import make_bennu_env
 from agents.selectors import (
     batch_observations,
     cell_centres_px,
     footprint_filter,
     state_fields,
 )
+from agents.stats import wilson_interval
 from hd_gym.envs.config import QUICK_CONFIG
 
-TINY = QUICK_CONFIG
+TINY = {**QUICK_CONFIG, "torch_threads": 1}
 G, S, IMG = 8, 32, 64
 
 
@@ -122,8 +117,11 @@ def test_cell_centres_match_the_env_convention() -> None:
     k = IMG // G
     assert rows[0] == cols[0] == k // 2
     assert rows[G * G - 1] == (G - 1) * k + k // 2
-    r_obs, _ = cell_centres_px(G, S, IMG)
+    r_obs, c_obs = cell_centres_px(G, S, IMG)
     assert r_obs[0] == pytest.approx((k // 2 + 0.5) * S / IMG - 0.5)
+    hold = (G // 2) * G + G // 2  # the hold cell aims at the view centre
+    assert r_obs[hold] == c_obs[hold] == (S - 1) / 2 and rows[hold] == cols[hold] == (IMG - 1) / 2
+    assert greedy().divert_m(make_obs(np.ones((S, S), np.float32)), G)[hold] == 0.0
 
 
 def test_greedy_picks_the_safe_region() -> None:
@@ -254,6 +252,8 @@ class FakeBennuEnv(gym.Env):
         c = np.arange(G) * k + k // 2
         rr, cc = np.meshgrid(c, c, indexing="ij")
         self._centers = np.stack([rr.ravel(), cc.ravel()], 1)
+        self.hold_action = (G // 2) * G + G // 2
+        self._centers[self.hold_action] = (IMG // 2, IMG // 2)  # the aim, as the real env
 
     def _new_view(self) -> None:
         rng = self.np_random
@@ -302,6 +302,11 @@ class FakeBennuEnv(gym.Env):
     def cell_centers(self) -> np.ndarray:
         return self._centers.copy()
 
+    def action_expected_safety(self) -> np.ndarray:
+        """The truth at each cell's centre (no dispersion in the fake env)."""
+        r, c = self._centers[:, 0], self._centers[:, 1]
+        return (self.label[r, c] == 1).astype(np.float64)
+
     def step(self, action: Any):
         a = int(action)
         r, c = self._centers[a]
@@ -341,6 +346,7 @@ def test_oracle_picks_a_truly_safe_cell() -> None:
         r, c = env.cell_centers()[int(a)]
         assert env.ground_truth()[r, c] == 1
         assert env.action_masks()[int(a)]  # read from the bound env
+        assert env.action_expected_safety()[int(a)] == 1.0
 
 
 def test_oracle_needs_an_env() -> None:
@@ -458,8 +464,8 @@ def test_train_policy_and_load_it_as_an_agent(tmp_path) -> None:
     assert res.best_model is not None and (tmp_path / "run" / "best_model.zip").is_file()
     assert list((tmp_path / "run" / "checkpoints").glob("*.zip"))
     cfg = json.loads((tmp_path / "run" / "train_config.json").read_text())
-    assert cfg["eval_env_kwargs"]["sites"] == ["sandpiper"]
-    assert cfg["env_kwargs"]["sites"] == ["nightingale", "kingfisher", "osprey"]
+    assert cfg["eval_env_kwargs"]["sites"] == ["osprey"]  # the validation split
+    assert cfg["env_kwargs"]["sites"] == ["nightingale", "kingfisher"]  # the train split
     agent = make_agent(f"ppo:{res.final_model}")
     env = FakeBennuEnv()
     obs, _ = env.reset(seed=0)
@@ -469,90 +475,30 @@ def test_train_policy_and_load_it_as_an_agent(tmp_path) -> None:
     assert agent.predict(batch)[0].shape == (2,)
 
 
-# ------------------------------------------------------------------------ benchmark
-
-
-def test_benchmark_on_the_fake_env_writes_reports(tmp_path) -> None:
-    res = run_benchmark(["random", "nadir", "greedy-uncertainty", "oracle"], episodes=6,
-                        seed=5, make_env=FakeBennuEnv, progress=False,
-                        examples=1)  # fmt: skip
-    assert res.scenes_identical
-    seeds = {n: [r["scene_seed"] for r in recs] for n, recs in res.records.items()}
-    assert len({tuple(v) for v in seeds.values()}) == 1
-    assert [r["seed"] for r in res.records["oracle"]] == list(range(5, 11))
-    s = res.summary["oracle"]
-    assert s["n"] == 6 and s["safe_rate"] == 1.0
-    assert s["safe_rate_ci95"] == pytest.approx(list(wilson_interval(6, 6)))
-    assert res.summary["oracle"]["mean_return"] > res.summary["random"]["mean_return"]
-    assert set(s["breakdown"]) >= {"gsd_m", "viewing_angle_deg", "visibility_ratio"}
-    assert sum(b["n"] for b in s["breakdown"]["visibility_ratio"]) == 6
-    jp = write_json(res, tmp_path / "b.json")
-    data = json.loads(jp.read_text())
-    assert data["agents"]["nadir"]["n"] == 6 and data["scenes_identical"] is True
-    assert len(data["episode_records"]["random"]) == 6
-    md = write_markdown(res, tmp_path / "b.md").read_text()
-    assert "| oracle | 100.0 |" in md and "visibility_ratio" in md
-    png = write_examples_png(res, tmp_path / "b.png")
-    assert png is not None and png.stat().st_size > 0
-
-
-def test_summarize_breakdown_counts() -> None:
-    recs = [{"landed_safe": i % 2 == 0, "false_safe": False, "divert_m": 1.0, "return": 0.0,
-             "gsd_m": 0.05 + 0.01 * i} for i in range(4)]  # fmt: skip
-    s = summarize(recs, {"gsd_m": [0.05, 0.065, 0.08]})
-    rows = s["breakdown"]["gsd_m"]
-    assert [r["n"] for r in rows] == [2, 2]
-    assert [r["safe_rate"] for r in rows] == [0.5, 0.5]
-    assert s["safe_rate"] == 0.5 and s["mean_divert_m"] == 1.0
-
-
-def test_benchmark_on_the_real_env_gives_the_same_scenes(tmp_path) -> None:
-    """The live env (examples/evaluate_agents.py --quick covers it in the default suite)."""
-    res = run_benchmark(["nadir", "greedy-uncertainty", "oracle"], site="sandpiper",
-                        episodes=2, seed=0, env_kwargs=TINY, progress=False,
-                        examples=1)  # fmt: skip
-    assert res.scenes_identical
-    seeds = [[r["scene_seed"] for r in recs] for recs in res.records.values()]
-    assert seeds[0] == seeds[1] == seeds[2] and len(set(seeds[0])) == 2
-    for recs in res.records.values():
-        for r in recs:
-            assert r["site"] == "sandpiper" and r["steps"] == TINY["descent_steps"]
-            assert r["landed_safe"] == (r["truly_safe"] is True)  # as the env scores it
-    assert res.summary["oracle"]["safe_rate"] >= res.summary["nadir"]["safe_rate"]
-    write_json(res, tmp_path / "r.json")
-    write_markdown(res, tmp_path / "r.md")
-    assert write_examples_png(res, tmp_path / "r.png") is not None
-
-
 # ------------------------------------------------------------------------------- CLI
 
 
-def test_cli_parsers() -> None:
+def test_train_policy_cli_parser() -> None:
     import argparse
 
-    from agents.cli import add_parsers, env_overrides
+    from agents.cli import add_parsers
 
     ap = argparse.ArgumentParser()
     add_parsers(ap.add_subparsers(dest="command", required=True))
-    a = ap.parse_args(["benchmark", "--agents", "random,oracle", "--episodes", "5",
-                       "--replay-dir", "store", "--env", "grid_size=8", "--env",
-                       "gsd_schedule=(0.1, 0.05)", "--json", "x.json"])  # fmt: skip
-    assert a.site == "sandpiper" and a.episodes == 5 and a.func.__name__ == "cmd_benchmark"
-    cfg = env_overrides(a)
-    assert cfg == {"grid_size": 8, "gsd_schedule": (0.1, 0.05), "source": "replay",
-                   "replay_dir": "store"}  # fmt: skip
     t = ap.parse_args(["train-policy", "--out", "run", "--train-sites", "osprey,kingfisher"])
-    assert t.train_sites == ("osprey", "kingfisher") and t.eval_site == "sandpiper"
+    assert t.train_sites == ("osprey", "kingfisher") and t.eval_site == "osprey"
     assert t.func.__name__ == "cmd_train_policy"
-    with pytest.raises(SystemExit):
-        ap.parse_args(["benchmark", "--site", "bennu"])
+    d = ap.parse_args(["train-policy", "--out", "run"])
+    assert d.train_sites == ("nightingale", "kingfisher")  # the protocol's train split
 
 
 def test_screened_everywhere_still_ranks_by_probability() -> None:
     p = np.full((S, S), 0.5, np.float32)
     p[20:32, 20:32] = 0.9
     obs = make_obs(p, np.full((S, S), 0.69, np.float32), threshold=0.3)
-    a, _ = greedy(k_sigma=0.0).predict(obs)
+    # no divert penalty: everything is screened, so the unscreened P(safe) (weighted 0.01)
+    # decides, and 0.005 / m of divert would tie the block with the hold cell's 0.5 at 0.9 m
+    a, _ = greedy(k_sigma=0.0, divert_weight=0.0).predict(obs)
     assert cell_rc(a)[0] >= 5 and cell_rc(a)[1] >= 5
 
 
@@ -566,3 +512,101 @@ def test_screening_treats_confident_unsafe_as_unsafe() -> None:
     p[20:32, 20:32] = 0.9
     a, _ = greedy(k_sigma=0.0).predict(make_obs(p, h, threshold=0.3))
     assert cell_rc(a)[0] >= 5 and cell_rc(a)[1] >= 5
+
+
+# ------------------------------------------------------------ nadir and oracle, real env
+
+
+def _episode(env: Any, agent: Any, seed: int, check: Any = None) -> dict[str, Any]:
+    """One episode of ``agent`` on ``env``; ``check(env, action)`` before every step."""
+    obs, _ = env.reset(seed=seed)
+    term = False
+    diverts = []
+    while not term:
+        a = int(agent.predict(obs)[0])
+        if check is not None:
+            check(env, a)
+        obs, _, term, trunc, info = env.step(a)
+        assert trunc is False
+        diverts.append(info["divert_m"])
+    return {**info, "diverts": diverts}
+
+
+def test_nadir_holds_the_aim_at_every_level() -> None:
+    env = make_bennu_env(**{**TINY, "descent_steps": 3})
+    agent = make_agent("nadir", env=env)
+    hold = env.unwrapped.hold_action
+
+    def check(e: Any, a: int) -> None:
+        assert a == hold and e.unwrapped.action_masks()[hold]
+
+    diverts = []
+    for seed in range(3):
+        info = _episode(env, agent, seed, check)
+        assert len(info["diverts"]) == 3 and info["target_cell"] == hold
+        assert np.array_equal(info["target_xy"], info["aim_xy"])
+        diverts += info["diverts"]
+    assert np.mean(diverts) < 0.1 and all(d == 0.0 for d in diverts)  # exactly no divert
+    env.close()
+
+
+def test_oracle_chooses_the_highest_expected_safety_of_the_allowed_actions() -> None:
+    env = make_bennu_env(**TINY, divert_budget_m=3.0, sites=("kingfisher",))
+    oracle = make_agent("oracle", env=env)
+    seen: list[float] = []
+
+    def check(e: Any, a: int) -> None:
+        u = e.unwrapped
+        ae, mask = u.action_expected_safety(), u.action_masks()
+        assert mask[a]
+        # ties are broken towards the aim by at most 1e-9 per observation pixel of divert
+        assert ae[a] >= ae[mask].max() - 1e-7
+        seen.append(float(ae[mask].max() - ae[mask].min()))
+
+    for seed in range(3):
+        _episode(env, oracle, seed, check)
+    assert max(seen) > 0.1  # the choice mattered somewhere
+    env.close()
+
+
+def test_oracle_lands_safe_at_least_as_often_as_greedy() -> None:
+    """Paired episodes (the same seeds: the same scenes, starts and dispersions)."""
+    n = 16
+    rates, final = {}, {}
+    for name in ("oracle", "greedy"):
+        env = make_bennu_env(**TINY, sites=("osprey",))
+        agent = make_agent(name, env=env)
+        safe, expected = [], []
+        for seed in range(n):
+            chosen: list[float] = []
+
+            def check(e: Any, a: int, chosen: list = chosen) -> None:
+                chosen.append(float(e.unwrapped.action_expected_safety()[a]))
+
+            safe.append(_episode(env, agent, 500 + seed, check)["landed_safe"])
+            expected.append(chosen[-1])  # at the last decision: P(safe) of the touchdown
+        rates[name], final[name] = float(np.mean(safe)), float(np.mean(expected))
+        env.close()
+    assert rates["oracle"] >= rates["greedy"]
+    assert final["oracle"] > final["greedy"]  # what the oracle maximises at touchdown
+    assert rates["oracle"] >= 0.6
+
+
+def test_oracle_on_an_sb3_vec_env_of_real_envs() -> None:
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: make_bennu_env(**TINY)] * 2)
+    oracle = make_agent("oracle", env=venv)
+    venv.seed(4)
+    obs = venv.reset()
+    for _ in range(TINY["descent_steps"]):
+        ae = venv.env_method("action_expected_safety")
+        masks = venv.env_method("action_masks")
+        actions, _ = oracle.predict(obs)
+        assert actions.shape == (2,)
+        for a, e, m in zip(actions, ae, masks, strict=True):
+            assert m[a] and e[a] >= e[m].max() - 1e-7
+        obs, _, dones, _ = venv.step(actions)
+    assert dones.all()
+    venv.close()

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import pickle
 import subprocess
 import sys
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +17,7 @@ import pytest
 import hd_gym  # noqa: F401 - registers the envs
 from hd_gym.envs import DEFAULT_CONFIG, make_config
 from hd_gym.envs.bennu_hd import STATE_FIELDS, BennuHDContinuousEnv, BennuHDEnv
-from hd_gym.envs.config import CONFIG_DOC, default_gsd_schedule
+from hd_gym.envs.config import CONFIG_DOC, QUICK_CONFIG, default_gsd_schedule
 from hd_gym.envs.wrappers import FullMapsInInfo
 
 # a reduced config: 256 x 256 DEM, 64 px images, reset well under a second once warm
@@ -280,7 +282,7 @@ def test_out_of_space_actions_raise() -> None:
 def test_masks_honour_the_budget_and_correct_to_the_nearest_allowed_cell() -> None:
     env = make(divert_budget_m=1.0)
     env.reset(seed=5)
-    seen, d = env._cell_divert()
+    seen, d, _ = env._cell_divert()
     mask = env.action_masks()
     assert mask.dtype == bool and mask.shape == (64,)
     assert mask[env._center_cell]
@@ -299,14 +301,15 @@ def test_masks_honour_the_budget_and_correct_to_the_nearest_allowed_cell() -> No
     assert info["divert_budget_left_m"] == pytest.approx(1.0 - info["divert_m"])
 
 
-def test_zero_budget_keeps_the_centre_cell_and_clamps() -> None:
+def test_zero_budget_allows_only_the_hold_cell() -> None:
     env = make(divert_budget_m=0.0)
     env.reset(seed=5)
     mask = env.action_masks()
-    assert mask.sum() == 1 and mask[env._center_cell]
-    _, r, _, _, info = env.step(env._center_cell)
-    assert info["budget_clamped"] and info["divert_m"] == 0.0
-    assert np.allclose(info["target_xy"], info["aim_xy"])
+    assert mask.sum() == 1 and mask[env.hold_action]
+    _, r, _, _, info = env.step(0)  # corrected to the hold cell: no divert, nothing to clamp
+    assert info["action_corrected"] and info["target_cell"] == env.hold_action
+    assert not info["budget_clamped"] and info["divert_m"] == 0.0
+    assert np.array_equal(info["target_xy"], info["aim_xy"])
     assert r == pytest.approx(-DEFAULT_CONFIG["step_cost"])
 
 
@@ -353,7 +356,11 @@ def test_reward_is_the_formula_at_a_known_touchdown(steps: int) -> None:
         info["prob_safe_at_target"] > 0.5 and info["entropy_at_target"] <= env.entropy_threshold
     )
     assert info["called_safe"] is called
-    assert info["false_safe"] is (called and truth is False)
+    predicted = info["prob_safe_at_target"] > 0.5
+    assert info["target_predicted_safe"] is predicted
+    assert info["target_truly_safe"] is truth  # sigma 0: the touchdown is the target
+    assert info["touchdown_truly_safe"] is truth and info["nav_loss"] is False
+    assert info["false_safe"] is (predicted and truth is not True)
     assert info["divert_budget_left_m"] == pytest.approx(10.0 - total_divert)
     with pytest.raises(RuntimeError, match="episode is over"):
         env.step(0)
@@ -446,3 +453,306 @@ def test_make_view_fills_the_view() -> None:
     assert v.altitude_m > 0 and 0 <= v.visibility_ratio <= 1
     assert np.array_equal(make_view(scene, seed=3, **kw).prob_safe, v.prob_safe)
     assert not np.array_equal(make_view(scene, seed=4, **kw).image, v.image)
+
+
+# ------------------------------------------------ touchdown truth, hold cell, termination
+
+# QUICK_CONFIG: a 128 x 128 DEM at 10 cm, 64 px views, an 8 x 8 grid, 2 decisions
+QUICK = {**QUICK_CONFIG, "torch_threads": 1, "sites": ("osprey",)}
+WEIGHTS = dict(reward_safe=3.0, reward_unsafe=-2.0, reward_invalid=-5.0, divert_cost=0.1,
+               step_cost=0.02)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=16)
+def independent_truth(site: str, scene_seed: int, extent_m: float, resolution_m: float,
+                      mode: str) -> tuple[Any, Any]:  # fmt: skip
+    """The scene regenerated from its site and seed, and ALHAT recomputed on its DEM."""
+    from hd_gym.hazard import alhat
+    from hd_gym.scene import Scene
+
+    scene = Scene.from_site(site, scene_seed, extent_m=extent_m, resolution_m=resolution_m)
+    return scene.dem, alhat(scene.dem.elevation, scene.dem.resolution, mode=mode)
+
+
+def truth_of(env: BennuHDEnv, info: dict) -> tuple[Any, Any]:
+    cfg = env.config
+    return independent_truth(info["site"], info["scene_seed"], cfg["extent_m"],
+                             cfg["resolution_m"], cfg["hazard_mode"])  # fmt: skip
+
+
+def verdict(dem: Any, haz: Any, xy: np.ndarray) -> bool | None:
+    """ALHAT at the DEM cell nearest ``xy``: None off the grid or where ALHAT is invalid."""
+    x, y = float(xy[0]), float(xy[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return None
+    j = int(np.rint((x - dem.x0) / dem.resolution))
+    i = int(np.rint((y - dem.y0) / dem.resolution))
+    h, w = dem.elevation.shape
+    if not (0 <= i < h and 0 <= j < w) or not haz.valid[i, j]:
+        return None
+    return bool(haz.safe[i, j])
+
+
+def check_outcome(env: BennuHDEnv, info: dict, reward: float) -> bool | None:
+    """Every touchdown field against the independently recomputed ALHAT; the verdict."""
+    dem, haz = truth_of(env, info)
+    truly = verdict(dem, haz, info["touchdown_xy"])
+    at_target = verdict(dem, haz, info["target_xy"])
+    cfg = env.config
+    assert info["truly_safe"] is truly and info["touchdown_truly_safe"] is truly
+    assert info["target_truly_safe"] is at_target
+    assert info["landed_safe"] is (truly is True)
+    assert info["nav_loss"] is (at_target is True and truly is not True)
+    predicted = info["prob_safe_at_target"] > 0.5
+    assert info["target_predicted_safe"] is predicted
+    assert info["false_safe"] is (predicted and at_target is not True)
+    called = predicted and info["entropy_at_target"] <= env.entropy_threshold
+    assert info["called_safe"] is called
+    weight = {True: cfg["reward_safe"], False: cfg["reward_unsafe"]}.get(
+        truly, cfg["reward_invalid"]
+    )
+    assert reward == pytest.approx(weight - cfg["divert_cost"] * info["divert_m"]
+                                   - cfg["step_cost"])  # fmt: skip
+    return truly
+
+
+def _argbest(env: BennuHDEnv, best: bool) -> int:
+    ae = env.action_expected_safety()
+    ae = np.where(env.action_masks(), ae if best else -ae, -np.inf)
+    return int(np.argmax(ae))
+
+
+@pytest.mark.parametrize("mode", ["slope_roughness", "roughness_only"])
+def test_touchdown_verdict_is_alhat_at_the_dispersed_touchdown(mode: str) -> None:
+    env = BennuHDEnv(**QUICK, hazard_mode=mode, nav_sigma_m=0.3, **WEIGHTS)
+    outcomes = set()
+    for seed in range(4):
+        for best in (True, False):
+            _, info = env.reset(seed=seed)
+            dem, haz = truth_of(env, info)
+            tm = env.source.truth  # the env's truth map is ALHAT on the same DEM
+            assert np.array_equal(tm.valid, haz.valid)
+            assert np.array_equal(tm.safe, haz.safe & haz.valid)
+            assert (tm.x0, tm.y0, tm.resolution) == (dem.x0, dem.y0, dem.resolution)
+            term = False
+            while not term:
+                _, r, term, trunc, info = env.step(_argbest(env, best))
+                assert trunc is False
+            err = np.asarray(info["touchdown_xy"]) - info["target_xy"]
+            assert 0 < np.linalg.norm(err) < 6 * 0.3
+            outcomes.add(check_outcome(env, info, r))
+    assert {True, False} <= outcomes
+
+
+def test_forced_touchdowns_score_safe_unsafe_and_invalid() -> None:
+    """The drawn dispersion is set so the touchdown lands on chosen DEM cells."""
+    sigma = 1.0
+    env = BennuHDEnv(**{**QUICK, "descent_steps": 1}, nav_sigma_m=sigma, **WEIGHTS)
+    _, info = env.reset(seed=3)
+    dem, haz = truth_of(env, info)
+    h, w = dem.elevation.shape
+    cells = {
+        True: tuple(np.argwhere(haz.valid & haz.safe)[0]),
+        False: tuple(np.argwhere(haz.valid & ~haz.safe)[0]),
+        "border": (0, w // 2),  # on the grid, but ALHAT has no support there
+    }
+    assert not haz.valid[cells["border"]]
+    points = {k: np.array([dem.x0 + j * dem.resolution, dem.y0 + i * dem.resolution])
+              for k, (i, j) in cells.items()}  # fmt: skip
+    points["off"] = np.array([dem.x0 - 3.0, dem.y0 + 0.5 * h * dem.resolution])
+    expect = {True: True, False: False, "border": None, "off": None}
+    for key, p in points.items():
+        _, info = env.reset(seed=3)
+        aim = env.current_view.center_xy
+        env._nav_error = (p - aim) / sigma  # the touchdown dispersion of this episode
+        _, r, term, trunc, info = env.step(env.hold_action)  # target = aim exactly
+        assert term is True and trunc is False
+        assert np.allclose(info["touchdown_xy"], p, atol=1e-9)
+        assert check_outcome(env, info, r) is expect[key]
+        assert r == pytest.approx({True: 3.0, False: -2.0}.get(expect[key], -5.0) - 0.02)
+
+
+def test_a_huge_navigation_error_lands_off_the_map() -> None:
+    env = BennuHDEnv(**{**QUICK, "descent_steps": 1}, nav_sigma_m=100.0, **WEIGHTS)
+    off = 0
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        _, r, term, trunc, info = env.step(env.hold_action)
+        assert term is True and trunc is False
+        dem, _ = truth_of(env, info)
+        x, y = info["touchdown_xy"]
+        half = 0.5 * (dem.elevation.shape[0] - 1) * dem.resolution
+        if max(abs(x - dem.x0 - half), abs(y - dem.y0 - half)) > half + dem.resolution:
+            off += 1
+            assert info["truly_safe"] is None and info["landed_safe"] is False
+            assert r == pytest.approx(-5.0 - 0.02)
+        check_outcome(env, info, r)
+    assert off >= 2  # P(on a 12.8 m map with sigma 100 m) is about 0.3 %
+
+
+def test_hold_cell_keeps_the_aim_exactly_at_every_level() -> None:
+    env = BennuHDEnv(**{**QUICK, "descent_steps": 3})
+    g, s = env.grid_size, env.image_size
+    hold = env.hold_action
+    assert hold == (g // 2) * g + g // 2
+    assert tuple(env.cell_centers()[hold]) == (s // 2, s // 2)
+    for seed in range(2):
+        _, info = env.reset(seed=seed)
+        term = False
+        while not term:
+            v = env.current_view
+            aim = v.center_xy.copy()
+            assert env.action_masks()[hold]
+            targets = env.action_targets()
+            assert np.array_equal(targets[hold], aim)
+            ae = env.action_expected_safety()
+            assert ae[hold] == pytest.approx(float(env.expected_safety(aim)))
+            _, _, term, trunc, info = env.step(hold)
+            assert trunc is False
+            assert info["divert_m"] == 0.0 and info["target_cell"] == hold
+            assert np.array_equal(info["target_xy"], aim)
+            assert info["target_px"] == (s // 2, s // 2)
+            assert not info["action_corrected"] and not info["budget_clamped"]
+            assert info["prob_safe_at_target"] == pytest.approx(float(v.prob_safe[s // 2, s // 2]))
+            assert info["divert_budget_left_m"] == env.config["divert_budget_m"]
+            if not term:
+                assert np.array_equal(env.current_view.center_xy, aim)  # no divert
+
+
+def test_action_targets_and_expected_safety_accessors() -> None:
+    env = BennuHDEnv(**QUICK, divert_budget_m=1.5, nav_sigma_m=0.3)
+    _, info = env.reset(seed=6)
+    v = env.current_view
+    mask = env.action_masks()
+    assert 0 < mask.sum() < mask.size
+    targets = env.action_targets()
+    assert targets.shape == (mask.size, 2)
+    cc = env.cell_centers()
+    for a in np.flatnonzero(mask):
+        if a != env.hold_action:  # an allowed cell aims at its centre pixel's ground point
+            assert np.allclose(targets[a], v.points[cc[a][0], cc[a][1], :2], atol=1e-6)
+            assert np.linalg.norm(targets[a] - v.center_xy) <= 1.5 + 1e-9
+    ae = env.action_expected_safety()
+    assert ae.shape == (mask.size,) and np.all((ae >= 0) & (ae <= 1))
+    np.testing.assert_array_equal(ae, env.expected_safety(targets))
+    one = env.expected_safety(targets[0])
+    assert one.shape == () and float(one) == ae[0]
+    # the expected safety of the aim against Monte Carlo on the independently recomputed truth
+    dem, haz = truth_of(env, info)
+    rng = np.random.default_rng(0)
+    n = 40_000
+    pts = v.center_xy + rng.normal(0.0, 0.3, (n, 2))
+    mc = np.mean([verdict(dem, haz, p) is True for p in pts])
+    se = math.sqrt(max(mc * (1 - mc), 1.0 / n) / n)
+    assert abs(ae[env.hold_action] - mc) < 5 * se + 1e-3
+    # step() aims exactly where action_targets() said, a masked action included
+    masked = int(np.flatnonzero(~mask)[0])
+    _, _, _, _, info = env.step(masked)
+    assert info["action_corrected"] and np.array_equal(info["target_xy"], targets[masked])
+
+
+def _rollout_single(env: gym.Env, action: Any) -> None:
+    env.reset(seed=0)
+    d = env.unwrapped.descent_steps
+    for k in range(d):
+        _, _, term, trunc, info = env.step(action)
+        assert term is (k == d - 1) and trunc is False
+    assert "truly_safe" in info
+
+
+def _no_time_limit(env: gym.Env) -> bool:
+    from gymnasium.wrappers import TimeLimit
+
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, TimeLimit):
+            return False
+        e = e.env
+    return True
+
+
+def test_touchdown_is_terminated_not_truncated_gym_make_and_registry() -> None:
+    from agents.registry import make_bennu_env
+
+    for env in (gym.make("BennuHD-v0", **QUICK), make_bennu_env(**QUICK),
+                make_bennu_env(**{**QUICK, "descent_steps": 3})):  # fmt: skip
+        assert _no_time_limit(env) and env.spec.max_episode_steps is None
+        _rollout_single(env, env.unwrapped.hold_action)
+        env.close()
+    c = gym.make("BennuHDContinuous-v0", **QUICK)
+    assert _no_time_limit(c)
+    _rollout_single(c, np.zeros(2, np.float32))
+    c.close()
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_touchdown_is_terminated_not_truncated_in_make_vec(mode: str) -> None:
+    kw = {"vector_kwargs": {"context": "spawn"}} if mode == "async" else {}
+    envs = gym.make_vec("hd_gym:BennuHD-v0", num_envs=2, vectorization_mode=mode, **kw,
+                        **QUICK)  # fmt: skip
+    try:
+        envs.reset(seed=1)
+        d = QUICK["descent_steps"]
+        for k in range(d):
+            _, _, term, trunc, _ = envs.step(np.array([36, 0]))
+            assert np.all(term == (k == d - 1)) and not np.any(trunc)
+    finally:
+        envs.close()
+
+
+def test_touchdown_is_terminated_not_truncated_in_sb3_dummy_vec_env() -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.registry import make_bennu_env
+
+    venv = DummyVecEnv([lambda: make_bennu_env(**QUICK)] * 2)
+    try:
+        assert all(_no_time_limit(e) for e in venv.envs)
+        venv.seed(2)
+        venv.reset()
+        d = QUICK["descent_steps"]
+        for k in range(d):
+            _, _, dones, infos = venv.step(np.array([36, 9]))
+            assert np.all(dones == (k == d - 1))
+        assert all(i["TimeLimit.truncated"] is False and "terminal_observation" in i
+                   and "truly_safe" in i for i in infos)  # fmt: skip
+    finally:
+        venv.close()
+
+
+SCENE = {"site": "kingfisher", "scene_seed": 4242, "sun_incidence_deg": 40.0,
+         "sun_azimuth_deg": 110.0}  # fmt: skip
+
+
+def test_forced_scene_and_seed_give_every_agent_the_same_start_and_dispersion() -> None:
+    from agents.registry import make_agent
+
+    runs = {}
+    for name in ("nadir", "greedy", "random"):
+        env = gym.make("BennuHD-v0", **QUICK, nav_sigma_m=0.3)
+        agent = make_agent(name, env=env, **({"seed": 5} if name == "random" else {}))
+        obs, info = env.reset(seed=21, options={"scene": SCENE})
+        ep = env.unwrapped.episode
+        assert (info["site"], info["scene_seed"]) == ("kingfisher", 4242)
+        assert (ep.sun_incidence_deg, ep.sun_azimuth_deg) == (40.0, 110.0)
+        start, first = ep.start_xy.copy(), obs
+        term = False
+        while not term:
+            obs, _, term, trunc, info = env.step(int(agent.predict(obs)[0]))
+            assert trunc is False
+        err = np.asarray(info["touchdown_xy"]) - info["target_xy"]
+        runs[name] = (start, first, err, np.asarray(info["target_xy"]))
+        env.close()
+    (s0, o0, e0, t0), *others = runs.values()
+    for s, o, e, _ in others:
+        assert np.array_equal(s, s0) and same_obs(o, o0)
+        np.testing.assert_allclose(e, e0, atol=1e-12)  # the same dispersion, whatever the aim
+    assert len({tuple(np.round(t, 9)) for *_, t in runs.values()}) > 1  # different targets
+    # another seed on the same forced scene: the same terrain, another start and dispersion
+    env = BennuHDEnv(**QUICK)
+    _, info = env.reset(seed=22, options={"scene": SCENE})
+    assert info["scene_seed"] == 4242 and not np.array_equal(env.episode.start_xy, s0)
+    with pytest.raises(ValueError, match="scene_seed"):
+        env.reset(seed=0, options={"scene": {"site": "osprey"}})
+    _, info = env.reset(seed=21)  # no forcing: the scene is drawn from the seed
+    assert info["site"] == "osprey"

@@ -94,7 +94,10 @@ class BennuHDEnv(gym.Env):
         centers = (np.arange(g) * self._cell_px + self._cell_px // 2).astype(np.int64)
         rr, cc = np.meshgrid(centers, centers, indexing="ij")
         self._centers = np.stack([rr.ravel(), cc.ravel()], axis=1)
+        # the hold cell (G // 2, G // 2) targets the aim itself: its pixel is the view centre
         self._center_cell = (g // 2) * g + g // 2
+        self._centers[self._center_cell] = (s // 2, s // 2)
+        self._nav_error = np.zeros(2)
         self._episode: EpisodeScene | None = None
         self._view: View | None = None
         self._divert_view: View | None = None
@@ -148,18 +151,50 @@ class BennuHDEnv(gym.Env):
         return self._view
 
     def perception(self) -> dict[str, np.ndarray]:
-        """Full-resolution float maps of the current view: prob_safe, entropy, mutual_info."""
+        """Float maps of the current view: prob_safe, entropy, mutual_info (image resolution
+        live; the store's lattice on replay, ``current_view.stride``)."""
         v = self.current_view
         return {"prob_safe": v.prob_safe.copy(), "entropy": v.entropy.copy(),
                 "mutual_info": v.mutual_info.copy()}  # fmt: skip
 
     def ground_truth(self) -> np.ndarray:
-        """The current view's label map (uint8: 1 safe, 0 unsafe, 255 none); privileged."""
-        return self.current_view.label.copy()
+        """The current view's label map (uint8: 1 safe, 0 unsafe, 255 none); privileged.
+
+        Image resolution live, the store's lattice on replay (as :meth:`perception`)."""
+        return np.array(self.current_view.label)
 
     def cell_centers(self) -> np.ndarray:
-        """(G*G, 2) int (row, col) full-resolution pixels of the cell centres, action order."""
+        """(G*G, 2) int (row, col) full-resolution pixels of the cell centres, action order.
+
+        The hold cell ``(G // 2, G // 2)`` is the view centre ``(S // 2, S // 2)``: choosing
+        it targets the current aim point (no divert)."""
         return self._centers.copy()
+
+    @property
+    def hold_action(self) -> int:
+        """The action that keeps the current aim (cell ``(G // 2, G // 2)``); always allowed."""
+        return int(self._center_cell)
+
+    def expected_safety(self, xy: np.ndarray) -> np.ndarray:
+        """Privileged: P(truly safe touchdown) when aiming at site-frame ``xy`` ((n, 2) or
+        (2,)), under the env's Gaussian navigation error (``nav_sigma_m``), from the
+        scene's ALHAT truth at DEM resolution (:class:`hd_gym.envs.truth.TruthMap`)."""
+        pts = np.asarray(xy, np.float64)
+        out = self.source.truth.expected_safety(pts.reshape(-1, 2), self.config["nav_sigma_m"])
+        return out if pts.ndim == 2 else out.reshape(())
+
+    def action_expected_safety(self) -> np.ndarray:
+        """Privileged: (n_actions,) :meth:`expected_safety` of every action's
+        :meth:`action_targets` (what the oracle maximises)."""
+        return self.expected_safety(self.action_targets())
+
+    def action_targets(self) -> np.ndarray:
+        """(n_actions, 2) site-frame points each discrete action would aim at now, after the
+        mask correction and the divert-budget clamp exactly as :meth:`step` applies them."""
+        mask = self.action_masks()
+        n = self.grid_size * self.grid_size
+        used = np.array([a if mask[a] else self._nearest_allowed(a, mask) for a in range(n)])
+        return self._targets(used)[0]
 
     @property
     def episode(self) -> EpisodeScene | None:
@@ -179,13 +214,28 @@ class BennuHDEnv(gym.Env):
         v = self.current_view
         if self._divert_view is v and self._divert is not None:
             return self._divert
-        r, c = self._centers[:, 0], self._centers[:, 1]
-        seen = v.valid[r, c]
-        xy = v.points[r, c, :2]
+        k, o = v.stride, v.offset
+        r, c = (self._centers[:, 0] - o) // k, (self._centers[:, 1] - o) // k
+        seen = v.valid[r, c].copy()
+        xy = v.points[r, c, :2].astype(np.float64)
         aim = self._aim()
-        d = np.hypot(xy[:, 0] - aim[0], xy[:, 1] - aim[1])  # float64 (aim is float64)
-        self._divert_view, self._divert = v, (seen, np.where(seen, d, np.inf))
+        h = self._center_cell
+        seen[h], xy[h] = True, aim  # the hold cell keeps the aim
+        d = np.hypot(xy[:, 0] - aim[0], xy[:, 1] - aim[1])
+        self._divert_view, self._divert = v, (seen, np.where(seen, d, np.inf), xy)
         return self._divert
+
+    def _targets(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Aim points of allowed ``cells`` (n, 2), their divert (n,) and whether each was
+        pulled back onto the divert-budget circle (n,)."""
+        seen, d, xy = self._cell_divert()
+        aim = self._aim()
+        t = np.where(seen[cells, None], xy[cells], aim)
+        dist = np.where(seen[cells], d[cells], 0.0)
+        clamped = dist > self._budget_left + 1e-9
+        frac = np.where(clamped, self._budget_left / np.maximum(dist, 1e-300), 1.0)
+        t = aim + (t - aim) * frac[:, None]
+        return t, np.where(clamped, self._budget_left, dist), clamped
 
     def action_masks(self) -> np.ndarray:
         """bool (G*G,): cells that see the surface within the divert budget left.
@@ -193,7 +243,7 @@ class BennuHDEnv(gym.Env):
         The cell holding the image centre is always allowed (a divert beyond the budget to it
         is pulled back onto the budget circle).
         """
-        seen, d = self._cell_divert()
+        seen, d, _ = self._cell_divert()
         mask = seen & (d <= self._budget_left + 1e-9)
         mask[self._center_cell] = True
         return mask
@@ -206,24 +256,29 @@ class BennuHDEnv(gym.Env):
         return int(allowed[np.argmin(dr * dr + dc * dc)])  # ties: lowest index
 
     def _nearest_valid_pixel(self, px: tuple[int, int]) -> tuple[int, int]:
+        """The stored pixel nearest ``px`` that sees the surface (``px`` itself live)."""
         v = self.current_view
-        if v.valid[px]:
-            return px
+        e = v.index(px)
+        if v.valid[e]:
+            return v.pixel(e) if v.stride > 1 else px
         rr, cc = np.nonzero(v.valid)
+        rr, cc = rr * v.stride + v.offset, cc * v.stride + v.offset
         k = int(np.argmin((rr - px[0]) ** 2 + (cc - px[1]) ** 2))
         return int(rr[k]), int(cc[k])
 
     def _pixel_of_xy(
         self, xy: np.ndarray, guess: tuple[float, float] | None = None, radius: int = 6
     ) -> tuple[int, int]:
-        """The valid pixel whose surface point is nearest ``xy`` (site frame).
+        """The valid (stored) pixel whose surface point is nearest ``xy`` (site frame).
 
-        With a ``guess`` (row, col) only a (2 * radius + 1)^2 window around it is searched,
-        widened to the whole image when the best pixel lies on the window's edge.
+        With a ``guess`` (row, col) only a (2 * radius + 1)^2 window of map entries around it
+        is searched, widened to the whole image when the best lies on the window's edge.
         """
         v = self.current_view
         h, w = v.valid.shape
         if guess is not None:
+            k = v.stride
+            guess = ((guess[0] - v.offset) / k, (guess[1] - v.offset) / k)
             r0 = int(np.clip(round(guess[0]) - radius, 0, h - 1))
             c0 = int(np.clip(round(guess[1]) - radius, 0, w - 1))
             r1, c1 = min(r0 + 2 * radius + 1, h), min(c0 + 2 * radius + 1, w)
@@ -240,7 +295,7 @@ class BennuHDEnv(gym.Env):
         edge = (r in (r0, r1 - 1) and 0 < r < h - 1) or (c in (c0, c1 - 1) and 0 < c < w - 1)
         if guess is not None and (edge or not np.isfinite(d.flat[k])):
             return self._pixel_of_xy(xy)
-        return r, c
+        return v.pixel((r, c))
 
     def _resolve(self, action: Any) -> tuple[tuple[int, int], dict[str, Any]]:
         """The target pixel of ``action`` and the correction info."""
@@ -248,16 +303,29 @@ class BennuHDEnv(gym.Env):
         mask = self.action_masks()
         used = a if mask[a] else self._nearest_allowed(a, mask)
         r, c = self._centers[used]
-        return (int(r), int(c)), {"action_corrected": used != a, "requested_cell": a}
+        return (int(r), int(c)), {"action_corrected": used != a, "requested_cell": a,
+                                  "_cell": int(used)}  # fmt: skip
 
     # ---------------------------------------------------------------------- API
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Draw a new scene and take the first view centred on the start point."""
+        """Draw a new scene and take the first view centred on the start point.
+
+        ``options={"scene": ...}`` forces the scene instead of drawing it: on the replay
+        source a stored scene's name, its index in the store, or a dict with its ``name``;
+        live, a dict with ``site``, ``scene_seed``, ``sun_incidence_deg`` and
+        ``sun_azimuth_deg`` (a replay store's manifest row or
+        :meth:`hd_gym.envs.precompute.SceneDraw.to_dict` serves both). The start jitter and
+        the navigation error are drawn from the seed either way, in the same order, so one
+        seed gives every agent (and both sources) the same start and the same dispersion.
+        """
         super().reset(seed=seed, options=options)
-        self._episode = self.source.new_scene(self.np_random)
+        scene = (options or {}).get("scene")
+        self._episode = (self.source.new_scene(self.np_random) if scene is None
+                         else self.source.new_scene(self.np_random, scene=scene))  # fmt: skip
+        self._nav_error = self.np_random.normal(0.0, 1.0, 2)  # the touchdown dispersion
         self._level = 0
         self._budget_left = float(self.config["divert_budget_m"])
         self._done = False
@@ -266,7 +334,10 @@ class BennuHDEnv(gym.Env):
         return self._obs(), self._info()
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        """Divert to the chosen target and descend, or touch down at the last step."""
+        """Divert to the chosen target and descend, or touch down at the last step.
+
+        The touchdown step returns ``terminated=True, truncated=False``.
+        """
         if self._view is None:
             raise RuntimeError("step() before reset(): call reset() first")
         if self._done:
@@ -275,24 +346,32 @@ class BennuHDEnv(gym.Env):
         px, extra = self._resolve(action)
         v = self.current_view
         aim = self._aim()
-        target = v.points[px][:2].astype(np.float64) if v.valid[px] else aim.copy()
-        divert = float(np.linalg.norm(target - aim))
-        clamped = divert > self._budget_left + 1e-9
+        cell = extra.pop("_cell", None)
+        if cell is not None:  # a grid cell: the cell's aim point, clamped to the budget
+            t, dist, clamp = self._targets(np.array([cell]))
+            target, divert, clamped = t[0], float(dist[0]), bool(clamp[0])
+        else:  # a pixel (continuous action)
+            e = v.index(px)
+            target = v.points[e][:2].astype(np.float64) if v.valid[e] else aim.copy()
+            divert = float(np.linalg.norm(target - aim))
+            clamped = divert > self._budget_left + 1e-9
+            if clamped:
+                target = aim + (target - aim) * (self._budget_left / divert)
+                divert = self._budget_left
         if clamped:
-            frac = self._budget_left / divert
-            target = aim + (target - aim) * frac
-            divert = self._budget_left
+            frac = divert / max(float(np.linalg.norm(self._unclamped(px, v) - aim)), 1e-300)
             mid = 0.5 * (self.image_size - 1)  # views are centred on the aim point
             guess = (mid + (px[0] - mid) * frac, mid + (px[1] - mid) * frac)
             px = self._pixel_of_xy(target, guess)
         self._budget_left = max(self._budget_left - divert, 0.0)
         reward = -cfg["divert_cost"] * divert - cfg["step_cost"]
         g, k = self.grid_size, self._cell_px
-        cell = (px[0] // k) * g + px[1] // k
-        ps, ent = float(v.prob_safe[px]), float(v.entropy[px])
+        cell_px = (px[0] // k) * g + px[1] // k
+        e = v.index(px)
+        ps, ent = float(v.prob_safe[e]), float(v.entropy[e])
         step_info: dict[str, Any] = {
             **extra,
-            "target_cell": int(cell),
+            "target_cell": int(cell_px if cell is None or clamped else cell),
             "target_px": (int(px[0]), int(px[1])),
             "target_xy": target.copy(),
             "divert_m": divert,
@@ -303,18 +382,25 @@ class BennuHDEnv(gym.Env):
         terminated = self._level == self.descent_steps - 1
         if terminated:
             sigma = float(cfg["nav_sigma_m"])
-            touchdown = target + self.np_random.normal(0.0, 1.0, 2) * sigma
+            touchdown = target + self._nav_error * sigma
             truly = self.source.safe_at(touchdown)
+            target_truth = self.source.safe_at(target)
             weight = {True: cfg["reward_safe"], False: cfg["reward_unsafe"]}.get(
                 truly, cfg["reward_invalid"]
             )
             reward += weight
-            called = ps > 0.5 and ent <= self.entropy_threshold
+            predicted = ps > 0.5
+            called = predicted and ent <= self.entropy_threshold
             step_info.update(
                 touchdown_xy=touchdown,
                 truly_safe=truly,
+                # the three outcomes of an episode (None: no ALHAT answer, counted as unsafe)
+                target_predicted_safe=bool(predicted),
+                target_truly_safe=target_truth,
+                touchdown_truly_safe=truly,
                 called_safe=bool(called),
-                false_safe=bool(called and truly is False),
+                false_safe=bool(predicted and target_truth is not True),
+                nav_loss=bool(target_truth is True and truly is not True),
                 landed_safe=truly is True,
             )
             self._done = True
@@ -323,6 +409,13 @@ class BennuHDEnv(gym.Env):
             self._view = self.source.view(self._level, target, self.np_random)
         self._last = {"aim_xy": aim, **step_info}
         return self._obs(), float(reward), bool(terminated), False, self._info(step_info, aim)
+
+    def _unclamped(self, px: tuple[int, int], v: View) -> np.ndarray:
+        """The aim point of pixel ``px`` before the budget clamp."""
+        if px == tuple(int(c) for c in self._centers[self._center_cell]):
+            return self._aim()
+        e = v.index(px)
+        return v.points[e][:2].astype(np.float64) if v.valid[e] else self._aim()
 
     def render(self) -> np.ndarray | None:
         """The rgb_array panel (image, safety, entropy; ground truth after touchdown)."""

@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from hd_gym.cli import env_kv, site_choice
+from hd_gym.cliutil import env_kv, site_choice
 
 __all__ = ["add_parsers", "cmd_benchmark", "cmd_train_policy", "env_overrides"]
 
@@ -52,6 +52,8 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
               "precompute a store with `bennu-hd precompute`", file=sys.stderr)  # fmt: skip
     train_kw = {**cfg, "sites": args.train_sites}
     eval_kw = {**cfg, "sites": (args.eval_site,)}
+    if args.eval_replay_dir is not None:  # the validation split's own store
+        eval_kw.update(source="replay", replay_dir=str(args.eval_replay_dir))
     res = train_policy(
         algo=args.algo,
         steps=args.steps,
@@ -80,6 +82,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         markdown,
         run_benchmark,
         write_examples_png,
+        write_forest_png,
         write_json,
         write_markdown,
     )
@@ -88,10 +91,12 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     names = parse_agent_list(args.agents)
     res = run_benchmark(
         names,
-        site=args.site,
-        episodes=args.episodes,
+        split=args.split,
+        scenes=args.scenes,
+        episodes_per_scene=args.episodes_per_scene,
         seed=args.seed,
         env_kwargs=env_overrides(args),
+        reference=args.reference,
         examples=args.examples if args.png else 0,
         progress=not args.no_progress,
     )
@@ -101,6 +106,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         write_markdown(res, args.md)
     if args.png:
         write_examples_png(res, args.png)
+    if args.forest:
+        write_forest_png(res, args.forest)
     print(markdown(res), end="")
     return 0
 
@@ -117,15 +124,19 @@ def demo_episodes(
 ) -> Path:
     """The demo's main part: ``episodes`` live BennuHD-v0 descents per agent on the defaults.
 
-    Same scenes for every agent; writes ``episodes.md`` / ``episodes.json`` (the benchmark's
+    One episode on each of the first ``episodes`` scene draws of ``site`` (the test split's
+    seed), the same for every agent; writes ``episodes.md`` / ``episodes.json`` (the benchmark's
     summary table) and ``episodes.png`` (the first episode of every agent) into ``out``;
     returns the PNG's path.
     """
     from agents.benchmark import markdown, run_benchmark, write_examples_png, write_json
     from agents.registry import parse_agent_list
+    from hd_gym.protocol import Split
 
-    res = run_benchmark(parse_agent_list(agents), site=site, episodes=episodes, seed=seed,
-                        env_kwargs=env or {}, examples=1, progress=progress)  # fmt: skip
+    demo = Split("demo", (site,), 3000)
+    res = run_benchmark(parse_agent_list(agents), split=demo, scenes=episodes,
+                        episodes_per_scene=1, seed=seed, env_kwargs=env or {}, examples=1,
+                        progress=progress)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     text = markdown(res)
     (out / "episodes.md").write_text(text)
@@ -144,9 +155,18 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--envs", type=int, default=4, help="parallel env processes")
     p.add_argument("--out", type=Path, required=True, help="run directory")
-    p.add_argument("--train-sites", type=_sites, default=("nightingale", "kingfisher", "osprey"),
-                   help="comma-separated training sites")  # fmt: skip
-    p.add_argument("--eval-site", type=site_choice, default="sandpiper", help="held-out site")
+    p.add_argument(
+        "--train-sites",
+        type=_sites,
+        default=("nightingale", "kingfisher"),
+        help="comma-separated training sites (the protocol's train split)",
+    )
+    p.add_argument("--eval-site", type=site_choice, default="osprey",
+                   help="validation site that checkpoints are chosen on (never the test "
+                   "site, sandpiper)")  # fmt: skip
+    p.add_argument("--eval-replay-dir", type=Path, default=None,
+                   help="replay store of the evaluation site (default: --replay-dir), e.g. "
+                   "one from `bennu-hd precompute --split validation`")  # fmt: skip
     p.add_argument("--eval-freq", type=int, default=10_000, help="env steps between evals")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps, 0 = off")
@@ -174,14 +194,32 @@ def add_parsers(subparsers: Any) -> None:
     p.set_defaults(func=cmd_train_policy)
 
     p = subparsers.add_parser("benchmark", help="landing benchmark of target selectors",
-                              description="Run agents on the same scenes of one site and "
-                              "report safe-landing rates with Wilson intervals.")  # fmt: skip
+                              description="Run agents on the same episodes of every scene of a "
+                              "protocol split and report safe-landing rates with scene-bootstrap "
+                              "intervals and paired differences (docs/benchmark.md).")  # fmt: skip
     p.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle",
                    help="comma-separated: random, nadir, greedy, greedy-uncertainty, "
                    "greedy-mean, oracle, ppo:PATH, maskable-ppo:PATH")  # fmt: skip
-    p.add_argument("--site", type=site_choice, default="sandpiper")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument(
+        "--split",
+        default="test",
+        choices=("train", "validation", "test"),
+        help="protocol split (test = sandpiper: report only, never tune on it)",
+    )
+    p.add_argument("--scenes", type=int, default=None,
+                   help="at most this many scenes per site (default: every stored scene; "
+                   "50 per site live)")  # fmt: skip
+    p.add_argument("--episodes-per-scene", type=int, default=3)
+    p.add_argument(
+        "--reference", default="greedy", help="agent the paired differences are taken against"
+    )
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    p.add_argument(
+        "--forest",
+        type=Path,
+        default=None,
+        help="write the forest plot of the paired differences as PNG",
+    )
     p.add_argument("--md", type=Path, default=None, help="write a Markdown report")
     p.add_argument("--png", type=Path, default=None, help="write example episodes as PNG")
     p.add_argument("--examples", type=int, default=2, help="example episodes per agent (PNG)")

@@ -28,8 +28,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/eval"))
     ap.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle")
-    ap.add_argument("--site", default="sandpiper")
-    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--split", default="test", choices=("train", "validation", "test"))
+    ap.add_argument("--scenes", type=int, default=None, help="scenes per site")
+    ap.add_argument("--episodes-per-scene", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--replay-dir", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="tiny env, 1 episode (for tests)")
@@ -41,9 +42,10 @@ def main() -> None:
     agents = parse_agent_list(args.agents)
     if args.quick:
         env_kwargs.update(QUICK_CONFIG)
-        args.episodes = 1
+        args.scenes, args.episodes_per_scene = 1, 1
         agents = [a for a in agents if a in ("nadir", "greedy-uncertainty", "oracle")] or agents
-    res = run_benchmark(agents, site=args.site, episodes=args.episodes, seed=args.seed,
+    res = run_benchmark(agents, split=args.split, scenes=args.scenes,
+                        episodes_per_scene=args.episodes_per_scene, seed=args.seed,
                         env_kwargs=env_kwargs, examples=1)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(res, args.out / "benchmark.json")

@@ -31,7 +31,8 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--eval-episodes", type=int, default=50)
     ap.add_argument("--eval-freq", type=int, default=10_000)
-    ap.add_argument("--benchmark-episodes", type=int, default=50)
+    ap.add_argument("--benchmark-episodes", type=int, default=50,
+                    help="validation scenes the trained policy is scored on (one episode each)")
     ap.add_argument("--warm-start", default=None, help="imitate this agent first")
     ap.add_argument("--warm-start-steps", type=int, default=15_000)
     ap.add_argument("--quick", action="store_true", help="tiny live env, 16 steps (for tests)")
@@ -57,8 +58,9 @@ def main() -> None:
         f"trained {res.algo} for {res.steps} steps in {res.seconds:.1f} s on {res.device}: "
         f"{res.final_model} (best: {res.best_model})"
     )
-    bench = run_benchmark([f"{args.algo}:{res.final_model}", "greedy-uncertainty"],
-                          site="sandpiper", episodes=args.benchmark_episodes, seed=10_000,
+    # scored on the validation split: the test split is for the final table only
+    bench = run_benchmark([f"{args.algo}:{res.final_model}", "greedy"], split="validation",
+                          scenes=args.benchmark_episodes, episodes_per_scene=1, seed=10_000,
                           env_kwargs=env_kwargs, examples=0)  # fmt: skip
     print(markdown(bench), end="")
 

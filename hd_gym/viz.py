@@ -117,12 +117,16 @@ def grid(panels: list[np.ndarray], cols: int, *, gap: int = 4) -> np.ndarray:
 
 
 def save_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
-    """Write an RGB (or grey) image as PNG atomically (temp file + rename)."""
+    """Write an RGB (or grey) image atomically (temp file + rename): PNG, or JPEG (quality
+    85) when ``path`` ends in ``.jpg`` / ``.jpeg`` (for large photographic figures)."""
     path = Path(path)
     img = rgb[..., ::-1] if rgb.ndim == 3 else rgb
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    jpeg = path.suffix.lower() in (".jpg", ".jpeg")
+    params = [cv2.IMWRITE_JPEG_QUALITY, 85] if jpeg else []
+    ok, buf = cv2.imencode(".jpg" if jpeg else ".png", np.ascontiguousarray(img), params)
     if not ok:
-        raise ValueError(f"could not encode an image of shape {rgb.shape} as PNG")
+        raise ValueError(f"could not encode an image of shape {rgb.shape} as "
+                         f"{'JPEG' if jpeg else 'PNG'}")  # fmt: skip
     write_atomic(path, buf.tobytes())
     return path
 

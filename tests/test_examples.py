@@ -43,4 +43,4 @@ def test_train_ppo(tmp_path: Path) -> None:
     out = run_example("train_ppo.py", "--quick", "--warm-start", "greedy-uncertainty", "--out",
                       str(tmp_path / "ppo"), timeout=1200)  # fmt: skip
     assert "trained ppo" in out and (tmp_path / "ppo" / "final_model.zip").is_file()
-    assert "| greedy-uncertainty |" in out
+    assert "| greedy |" in out  # scored against greedy on the validation split

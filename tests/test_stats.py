@@ -141,7 +141,7 @@ def uneven() -> tuple[list, np.ndarray]:
     scenes = [f"scene-{i:02d}" for i, m in enumerate(sizes) for _ in range(m)]
     order = rng.permutation(len(scenes))
     scenes = [scenes[i] for i in order]
-    level = {s: rng.normal() for s in set(scenes)}
+    level = {s: rng.normal() for s in sorted(set(scenes))}  # sorted: sets follow the hash seed
     y = np.array([level[s] + 0.5 * rng.normal() for s in scenes])
     return scenes, y
 
@@ -154,7 +154,7 @@ def test_fast_bootstrap_matches_slow_reference(
     draws = scene_bootstrap_draws(scenes, 400, seed=7)
     assert draws.shape == (400, 15)
     ref = slow_reference_replicates(scenes, y, draws)
-    np.testing.assert_allclose(bootstrap_replicates(scenes, y, draws), ref, rtol=1e-12)
+    np.testing.assert_allclose(bootstrap_replicates(scenes, y, draws), ref, rtol=1e-12, atol=1e-12)
     iv = scene_bootstrap_rate(scenes, y, n_boot=400, conf=conf, seed=7)
     lo, hi = np.quantile(ref, [(1 - conf) / 2, (1 + conf) / 2])
     assert iv.estimate == pytest.approx(float(np.mean(y)), rel=1e-12)

@@ -199,7 +199,8 @@ def add_parsers(subparsers: Any) -> None:
                               "intervals and paired differences (docs/benchmark.md).")  # fmt: skip
     p.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle",
                    help="comma-separated: random, nadir, greedy, greedy-uncertainty, "
-                   "greedy-mean, oracle, ppo:PATH, maskable-ppo:PATH")  # fmt: skip
+                   "greedy-mean, expected-safety, lcb, oracle, ppo:PATH, "
+                   "maskable-ppo:PATH")  # fmt: skip
     p.add_argument(
         "--split",
         default="test",

@@ -1,7 +1,9 @@
 """Agents by name: ``make_agent("greedy-uncertainty", env=env)``.
 
 Names: ``random``, ``nadir``, ``greedy`` (no uncertainty screening), ``greedy-uncertainty``,
-``greedy-mean`` (mean footprint filter, screened), ``oracle``, ``ppo:PATH`` and
+``greedy-mean`` (mean footprint filter, screened), ``expected-safety`` (P(safe) blurred by
+the touchdown dispersion), ``lcb`` (the same on a lower confidence bound of P(safe)),
+``oracle``, ``ppo:PATH`` and
 ``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model). Every agent has
 ``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
 and ``bind(env)``.
@@ -16,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from agents.selectors import (
+    ExpectedSafetySelector,
     GreedySelector,
     NadirSelector,
     OracleSelector,
@@ -33,7 +36,12 @@ __all__ = [
     "require_sb3_contrib",
 ]
 
-AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean", "oracle")
+AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
+               "expected-safety", "lcb", "oracle")  # fmt: skip
+#: parameters of the risk-aware selectors, chosen on the validation split
+#: (scripts/tune_selectors.py, docs/results/selector_tuning.md)
+EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.005, "sigma_scale": 2.0}
+LCB_KW: dict[str, float] = {"divert_weight": 0.005, "sigma_scale": 2.0, "lower_bound": 0.5}
 MODEL_PREFIXES = ("ppo", "maskable-ppo")
 
 
@@ -142,6 +150,10 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent:
     elif key.lower() == "greedy-mean":
         agent = GreedySelector(use_uncertainty=True, footprint="mean", **kw)
         agent.name = "greedy-mean"
+    elif key.lower() == "expected-safety":
+        agent = ExpectedSafetySelector(**{**EXPECTED_SAFETY_KW, **kw})
+    elif key.lower() == "lcb":
+        agent = ExpectedSafetySelector(**{**LCB_KW, **kw})
     elif key.lower() == "oracle":
         agent = OracleSelector(**kw)
     else:

@@ -40,6 +40,9 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_STATE_FIELDS",
+    "ExpectedSafetySelector",
+    "binary_entropy",
+    "mc_spread",
     "LANDER_RADIUS_M",
     "Selector",
     "GreedySelector",
@@ -371,9 +374,40 @@ def _decode_prob(obs: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.asarray(obs["safety"], np.float32).reshape(np.shape(obs["safety"])[-2:]) / 255.0
 
 
+def binary_entropy(p: np.ndarray) -> np.ndarray:
+    """h(p) = -p ln p - (1 - p) ln(1 - p) in nats (0 at p = 0 and 1)."""
+    q = np.clip(np.asarray(p, np.float64), 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -(q * np.log(q) + (1.0 - q) * np.log1p(-q))
+    return np.nan_to_num(h, nan=0.0).astype(np.float32)
+
+
 def _decode_entropy_nats(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The predictive entropy map; without an ``entropy`` observation h(P(safe)), which is the
+    same thing for two classes (docs/perception.md)."""
+    if "entropy" not in obs:
+        return binary_entropy(_decode_prob(obs))
     e = np.asarray(obs["entropy"], np.float32).reshape(np.shape(obs["entropy"])[-2:])
     return e / 255.0 * math.log(2.0)
+
+
+def _decode_epistemic_nats(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The mutual-information map (nats); ValueError when the observation has none."""
+    if "epistemic" not in obs:
+        raise ValueError(
+            "this selector needs the observation's 'epistemic' map: make the env "
+            "with uncertainty_maps including 'epistemic' (the default)"
+        )
+    e = np.asarray(obs["epistemic"], np.float32).reshape(np.shape(obs["epistemic"])[-2:])
+    return e / 255.0 * math.log(2.0)
+
+
+def mc_spread(p: np.ndarray, mutual_info: np.ndarray) -> np.ndarray:
+    """The standard deviation of the per-sample P(safe) implied by the mean ``p`` and the
+    mutual information: to second order in the spread, I = Var / (2 p (1 - p)) for two
+    classes, so sigma = sqrt(2 p (1 - p) I)."""
+    q = np.clip(np.asarray(p, np.float64), 0.0, 1.0)
+    return np.sqrt(np.maximum(2.0 * q * (1.0 - q) * np.asarray(mutual_info, np.float64), 0.0))
 
 
 class GreedySelector(Selector):
@@ -450,6 +484,52 @@ class GreedySelector(Selector):
         return (
             f"GreedySelector(use_uncertainty={self.use_uncertainty}, "
             f"footprint={self.footprint!r}, divert_weight={self.divert_weight})"
+        )
+
+
+class ExpectedSafetySelector(Selector):
+    """The cell whose aim has the highest expected safety under the navigation dispersion.
+
+    BICNet's P(safe) per pixel is the probability that ALHAT calls a lander centred there safe
+    (the footprint is in the label), so the probability of a safe touchdown aimed at a point is
+    P blurred by the touchdown Gaussian: a Gaussian filter of ``sigma_scale * nav_sigma_m`` in
+    observation pixels (outside the image counts as unsafe), sampled at the cell centres,
+    minus ``divert_weight`` per metre of divert. ``lower_bound`` > 0 first lowers every pixel
+    by that many MC standard deviations (:func:`mc_spread` of the observation's ``epistemic``
+    map), which makes it a lower-confidence-bound selector.
+    """
+
+    def __init__(self, divert_weight: float = 0.005, *, sigma_scale: float = 1.0,
+                 lower_bound: float = 0.0, **kw: Any) -> None:  # fmt: skip
+        if not sigma_scale > 0 or not lower_bound >= 0:
+            raise ValueError(f"sigma_scale must be > 0 and lower_bound >= 0, got {sigma_scale}, "
+                             f"{lower_bound}")  # fmt: skip
+        super().__init__(divert_weight=divert_weight, **kw)
+        self.sigma_scale = float(sigma_scale)
+        self.lower_bound = float(lower_bound)
+        self.name = "lcb" if lower_bound > 0 else "expected-safety"
+
+    def safety_map(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Per-pixel P(safe), lowered by ``lower_bound`` MC standard deviations."""
+        p = _decode_prob(obs)
+        if self.lower_bound > 0:
+            p = np.clip(p - self.lower_bound * mc_spread(p, _decode_epistemic_nats(obs)), 0, 1)
+        return np.asarray(p, np.float32)
+
+    def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:
+        p = self.safety_map(obs)
+        sigma_px = self.sigma_scale * self.nav_sigma_m / max(self.obs_pixel_m(obs), 1e-9)
+        blurred = cv2.GaussianBlur(p, (0, 0), sigmaX=max(sigma_px, 1e-3),
+                                   borderType=cv2.BORDER_CONSTANT)  # fmt: skip
+        rows, cols = cell_centres_px(self.grid_size, p.shape[0], self.image_size)
+        return _sample(blurred, rows, cols) - self.divert_weight * self.divert_m(
+            obs, self.grid_size
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"ExpectedSafetySelector(divert_weight={self.divert_weight}, "
+            f"sigma_scale={self.sigma_scale}, lower_bound={self.lower_bound})"
         )
 
 

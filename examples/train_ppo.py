@@ -31,8 +31,12 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--eval-episodes", type=int, default=50)
     ap.add_argument("--eval-freq", type=int, default=10_000)
-    ap.add_argument("--benchmark-episodes", type=int, default=50,
-                    help="validation scenes the trained policy is scored on (one episode each)")
+    ap.add_argument(
+        "--benchmark-episodes",
+        type=int,
+        default=50,
+        help="validation scenes the trained policy is scored on (one episode each)",
+    )
     ap.add_argument("--warm-start", default=None, help="imitate this agent first")
     ap.add_argument("--warm-start-steps", type=int, default=15_000)
     ap.add_argument("--quick", action="store_true", help="tiny live env, 16 steps (for tests)")

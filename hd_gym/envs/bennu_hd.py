@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from hd_gym.envs.config import make_config
-from hd_gym.envs.observation import LN2, observation_maps
+from hd_gym.envs.observation import LN2, OBS_CHANNELS, epistemic_u8, observation_maps
 from hd_gym.envs.source import EpisodeScene, View, ViewSource
 
 __all__ = ["STATE_FIELDS", "BennuHDContinuousEnv", "BennuHDEnv"]
@@ -79,6 +79,7 @@ class BennuHDEnv(gym.Env):
                 "`bennu-hd train` (or checkpoint=None for the shipped default)"
             )
         img = spaces.Box(0, 255, (1, o, o), np.uint8)
+        self._maps = ("image", "safety", *cfg["uncertainty_maps"])
         low = np.zeros(len(STATE_FIELDS), np.float32)
         high = np.array(
             [_STATE_HIGH_ALTITUDE_M, _STATE_HIGH_GSD_M, self.descent_steps,
@@ -86,7 +87,7 @@ class BennuHDEnv(gym.Env):
             np.float32,
         )  # fmt: skip
         self.observation_space = spaces.Dict(
-            {"image": img, "safety": img, "entropy": img,
+            {**{k: img for k in self._maps},
              "state": spaces.Box(low, high, (len(STATE_FIELDS),), np.float32)}
         )  # fmt: skip
         self._state_low, self._state_high = low, high  # clip bounds of every observation
@@ -461,12 +462,17 @@ class BennuHDEnv(gym.Env):
     def _obs(self) -> dict[str, np.ndarray]:
         v = self.current_view
         o = self.obs_size
-        if v.obs is not None and v.obs.shape[0] == o:
-            image, safety, ent = (np.ascontiguousarray(v.obs[None, :, :, k]) for k in range(3))
+        out: dict[str, np.ndarray] = {}
+        if v.obs is not None and v.obs.shape[0] == o and v.obs.shape[-1] >= len(OBS_CHANNELS):
+            for k, name in enumerate(OBS_CHANNELS):
+                if name in self._maps:
+                    out[name] = np.ascontiguousarray(v.obs[None, :, :, k])
         else:
-            image, safety, ent = (a[None] for a in observation_maps(v.image, v.prob_safe,
-                                                                      v.entropy, o))  # fmt: skip
-            image = image.copy()  # at o == S it is the view's own (read-only) pixels
+            image, safety, ent = observation_maps(v.image, v.prob_safe, v.entropy, o)
+            out = {"image": image[None].copy(), "safety": safety[None], "entropy": ent[None]}
+            if "epistemic" in self._maps:
+                out["epistemic"] = epistemic_u8(v.mutual_info, o)[None]
+            out = {k: a for k, a in out.items() if k in self._maps}
         state = np.array(
             [v.altitude_m, v.gsd_m, self._steps_left(), self._budget_left,
              self._episode.sun_incidence_deg if self._episode else 0.0,
@@ -475,7 +481,8 @@ class BennuHDEnv(gym.Env):
         )  # fmt: skip
         state[np.isnan(state)] = 0.0  # +-inf is clipped to the bounds below
         state = np.clip(state, self._state_low, self._state_high).astype(np.float32)
-        return {"image": image, "safety": safety, "entropy": ent, "state": state}
+        out["state"] = state
+        return out
 
     def _info(self, step_info: dict | None = None, aim: np.ndarray | None = None) -> dict:
         e = self._episode

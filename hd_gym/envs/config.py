@@ -26,6 +26,7 @@ __all__ = [
 
 SITES: tuple[str, ...] = ("nightingale", "kingfisher", "osprey", "sandpiper")
 SOURCES = ("render", "replay")
+UNCERTAINTY_MAPS = ("entropy", "epistemic")
 HAZARD_MODES = ("slope_roughness", "roughness_only")
 RENDERERS = ("pyrender", "raycast")
 CAMERAS = ("polycam", "mapcam", "samcam")
@@ -40,6 +41,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "hazard_mode": "slope_roughness",
     "image_size": 256,
     "obs_size": 64,
+    "uncertainty_maps": ("entropy", "epistemic"),
     "grid_size": 16,
     "descent_steps": 3,
     "gsd_schedule": None,
@@ -83,6 +85,9 @@ CONFIG_DOC: dict[str, str] = {
     "hazard_mode": "ALHAT mode of the ground truth: 'slope_roughness' or 'roughness_only'",
     "image_size": "full-resolution image side S in pixels (multiple of 32, 64..1024)",
     "obs_size": "observation map side in pixels (cv2 INTER_AREA downsampling, <= image_size)",
+    "uncertainty_maps": "which uncertainty maps the observation carries: a tuple of 'entropy' "
+    "(predictive entropy, a function of P(safe) alone for two classes) and 'epistemic' (mutual "
+    "information, the model's own uncertainty), both uint8 on [0, ln 2]; () for none",
     "grid_size": "G: the action grid is G x G cells over the image; must divide obs_size "
     "and image_size",
     "descent_steps": "D: decisions per episode (1 = contextual bandit)",
@@ -153,6 +158,18 @@ def _sites(cfg: dict) -> None:
     cfg["sites"] = names
 
 
+def _uncertainty(cfg: dict) -> None:
+    v = cfg["uncertainty_maps"]
+    names = (v,) if isinstance(v, str) else v
+    try:
+        names = tuple(str(s).strip().lower() for s in names)
+    except TypeError:
+        raise _bad("uncertainty_maps", v, f"a tuple of names from {UNCERTAINTY_MAPS}") from None
+    if any(s not in UNCERTAINTY_MAPS for s in names) or len(set(names)) != len(names):
+        raise _bad("uncertainty_maps", v, f"a tuple of distinct names from {UNCERTAINTY_MAPS}")
+    cfg["uncertainty_maps"] = tuple(m for m in UNCERTAINTY_MAPS if m in names)
+
+
 def _schedule(cfg: dict, d: int, resolution: float) -> None:
     v = cfg["gsd_schedule"]
     if v is None:
@@ -206,6 +223,7 @@ def make_config(overrides: Mapping[str, Any] | None = None, **kwargs: Any) -> di
         raise _bad("camera", cam, "one of " + ", ".join(map(repr, CAMERAS)))
     cfg["camera"] = cam.strip().lower()
     _sites(cfg)
+    _uncertainty(cfg)
     s = _int(cfg, "image_size", 64, 1024, ", a multiple of 32")
     if s % 32:
         raise _bad("image_size", s, "a multiple of 32 (BICNet's input stride)")

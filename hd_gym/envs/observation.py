@@ -21,6 +21,7 @@ import numpy as np
 
 __all__ = [
     "LN2",
+    "OBS_CHANNELS",
     "OBS_PAD",
     "crop_lattice",
     "crop_window",
@@ -33,6 +34,8 @@ __all__ = [
 ]
 
 LN2 = math.log(2.0)
+#: the observation maps, in the order of the lattice blocks' channels
+OBS_CHANNELS = ("image", "safety", "entropy", "epistemic")
 #: What a crop is padded with outside its level view: image, P(safe), entropy.
 OBS_PAD = (0.0, 0.0, LN2)
 _SAFETY_SCALE = np.float32(255.0)

@@ -90,7 +90,6 @@ OLD_FORMATS = ("bennu-hd-replay-1", "bennu-hd-replay-2")
 ARRAYS_FILE = "arrays.npz"
 LEVEL_ARRAYS = ("obs", "points", "prob_safe", "entropy", "mutual_info", "label", "counts",
                 "depth_sum")  # fmt: skip
-OBS_CHANNELS = ("image", "safety", "entropy", "epistemic")
 EDGE_MARGIN_PX = 4  # extra pixels around the reachable views (rounding)
 COARSE_CELLS = 8  # DEM cells per side of a coarse_z block
 # torch's CPU results change (in the last bits) with its thread count, so BICNet always runs on

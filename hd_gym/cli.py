@@ -254,7 +254,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                       batch_size=args.batch_size, lr=args.lr, optimizer=args.optimizer,
                       seed=args.seed, augment=not args.no_augment, device=args.device,
                       num_workers=args.num_workers, crop_size=args.crop_size,
-                      mc_samples=args.mc_samples, label_mode=args.label_mode)  # fmt: skip
+                      mc_samples=args.mc_samples, label_mode=args.label_mode,
+                      loss_resolution=args.loss_resolution, dropout=args.dropout,
+                      channels_last=args.channels_last)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -365,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--crop-size", type=int, default=None, help="random square training crops")
     p.add_argument("--mc-samples", type=int, default=8, help="MC passes for the threshold")
+    p.add_argument("--loss-resolution", choices=("nearest", "full"), default="nearest",
+                   help="labels shrunk to each head (nearest) or logits upsampled to the labels, "
+                   "every pixel supervised (full)")  # fmt: skip
+    p.add_argument("--dropout", type=float, default=0.5, help="MC-dropout rate of the 7 sites")
+    p.add_argument("--channels-last", action="store_true", help="channels_last memory format")
     p.add_argument(
         "--label-mode",
         choices=hz.MODES,

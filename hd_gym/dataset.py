@@ -580,6 +580,18 @@ class Dataset:
         return StoredFrame(index=k, image=image, label=labels[self.mode], depth=depth,
                            shadow=shadow, metadata=meta, labels=labels)  # fmt: skip
 
+    def image_and_label(self, index: int, mode: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``index``'s image and the label of ``mode`` (default the dataset's), reading
+        those two files only (what training needs; ``self[index]`` reads every file)."""
+        k = int(index) + (self._n if index < 0 else 0)
+        if not 0 <= k < self._n:
+            raise IndexError(f"frame {index} out of range for a dataset of {self._n} frames")
+        m = mode or self.mode
+        if m not in MODES:
+            raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")
+        suffix = "_label.png" if m == self.mode else f"_label_{m}.png"
+        return _read_png(self.path(k, ".png")), _read_png(self.path(k, suffix))
+
     def __iter__(self) -> Iterator[StoredFrame]:
         return self.iter()
 
@@ -628,9 +640,9 @@ def _torch_frames_class() -> type:
             return len(self._ds)
 
         def __getitem__(self, index: int) -> tuple[Any, Any]:
-            f = self._ds[index]
-            image = torch.from_numpy(f.image.astype(np.float32) / 255.0)[None]
-            label = torch.from_numpy(f.labels[self.mode].astype(np.int64))
+            img, lab = self._ds.image_and_label(index, self.mode)  # not depth, shadow, metadata
+            image = torch.from_numpy(img.astype(np.float32) / 255.0)[None]
+            label = torch.from_numpy(lab.astype(np.int64))
             if self.transform is not None:
                 image, label = self.transform(image, label)
             return image, label

@@ -381,21 +381,32 @@ def cascade_loss(
     labels: Tensor,
     weights: Sequence[float] = (1.0, 0.4, 0.16),
     ignore_index: int = 255,
+    resolution: str = "nearest",
 ) -> Tensor:
     """Weighted cross entropy over the cascade outputs ``(out_1/4, aux_1/8, aux_1/16)``.
 
-    ``labels`` (N, H, W) integer class indices at input resolution are resized by nearest
-    neighbour to each output's size; ``ignore_index`` pixels are excluded (a scale whose pixels
-    are all ignored contributes 0).
+    ``resolution="nearest"`` (the original ICNet recipe): ``labels`` (N, H, W) integer class
+    indices at input resolution are resized by nearest neighbour to each output's size, which
+    keeps one label pixel per output pixel (1/16 of them for the main head). ``"full"``: each
+    output's logits are upsampled bilinearly to the labels' size and every label pixel counts.
+    ``ignore_index`` pixels are excluded (a scale whose pixels are all ignored contributes 0).
     """
+    if resolution not in ("nearest", "full"):
+        raise ValueError(f"resolution must be 'nearest' or 'full', got {resolution!r}")
     if len(outputs) != len(weights):
         raise ValueError(f"got {len(outputs)} outputs but {len(weights)} weights")
     if labels.dim() != 3:
         raise ValueError(f"labels must be (N, H, W), got shape {tuple(labels.shape)}")
     total = outputs[0].new_zeros(())
     for out, w in zip(outputs, weights, strict=True):
-        lab = F.interpolate(labels[:, None].float(), size=out.shape[-2:], mode="nearest")
-        lab = lab[:, 0].long()
+        if resolution == "full":
+            # 2-channel logits: contiguous is the fast layout for this resize and the loss
+            out = F.interpolate(out.contiguous(), size=labels.shape[-2:], mode="bilinear",
+                                align_corners=False)  # fmt: skip
+            lab = labels.long()
+        else:
+            lab = F.interpolate(labels[:, None].float(), size=out.shape[-2:], mode="nearest")
+            lab = lab[:, 0].long()
         valid = (lab != ignore_index).sum()
         ce = F.cross_entropy(out, lab, ignore_index=ignore_index, reduction="sum")
         total = total + w * ce / valid.clamp(min=1)

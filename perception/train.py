@@ -92,6 +92,10 @@ class TrainConfig:
     available. ``mc_samples``/``threshold_images`` set the MC-dropout entropy threshold.
     ``label_mode`` trains on another hazard mode's labels than the datasets' own (every
     dataset stores the labels of both modes); ``None`` keeps the datasets' mode.
+    ``loss_resolution``: ``"nearest"`` (labels shrunk to each head, the recipe of the shipped
+    checkpoint) or ``"full"`` (logits upsampled to the labels: every label pixel counts;
+    :func:`perception.bicnet.cascade_loss`). ``channels_last`` trains in that memory format
+    (faster convolutions on CPU; ``bench/bench_train.py``).
     """
 
     train_dirs: tuple[str, ...]
@@ -114,8 +118,13 @@ class TrainConfig:
     mc_samples: int = 8
     threshold_images: int = 64
     label_mode: str | None = None
+    loss_resolution: str = "nearest"
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
+        if self.loss_resolution not in ("nearest", "full"):
+            raise ValueError(f"loss_resolution must be 'nearest' or 'full', got "
+                             f"{self.loss_resolution!r}")  # fmt: skip
         object.__setattr__(self, "train_dirs", _paths(self.train_dirs))
         object.__setattr__(self, "val_dirs", _paths(self.val_dirs))
         if not self.train_dirs:
@@ -597,6 +606,8 @@ def _train(
     steps = n_train // batch
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
     model = BICNet(num_classes=2, in_channels=1, dropout=cfg.dropout).to(dev)
+    if cfg.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     optimizer = _optimizer(cfg, model)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, _poly(cfg.epochs * steps, cfg.poly_power)
@@ -657,7 +668,9 @@ def _train(
                     gamma=cfg.gamma, geometric=cfg.augment,
                 )  # fmt: skip
                 img, lab = img.to(dev, non_blocking=True), lab.to(dev, non_blocking=True)
-                loss = cascade_loss(model(img), lab)
+                if cfg.channels_last:
+                    img = img.contiguous(memory_format=torch.channels_last)
+                loss = cascade_loss(model(img), lab, resolution=cfg.loss_resolution)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

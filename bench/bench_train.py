@@ -1,0 +1,89 @@
+"""Benchmark BICNet training throughput: one optimiser step, and reading a training frame.
+
+    python bench/bench_train.py [--size 256] [--batch 8] [--steps 12] [--data DIR]
+
+Prints the median wall time of one AdamW step (forward, cascade loss, backward, update;
+dropout 0.5, train mode) and the images per second, for the loss at the heads' resolution
+("nearest", the shipped checkpoint's recipe) and at the labels' ("full"), in contiguous and
+channels_last memory formats; then, with ``--data`` (a ``bennu-hd generate`` dataset), the
+median time to read one frame for training: the whole frame (``Dataset[k]``: image, both
+labels, depth/shadow npz, metadata) against ``Dataset.image_and_label``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from perception.bicnet import BICNet, cascade_loss
+
+
+def step_seconds(size: int, batch: int, steps: int, resolution: str, channels_last: bool) -> float:
+    """Median seconds of one training step (after two warm-up steps)."""
+    torch.manual_seed(0)
+    model = BICNet(num_classes=2, in_channels=1, dropout=0.5)
+    img = torch.rand(batch, 1, size, size)
+    lab = (torch.rand(batch, size, size) < 0.5).long()
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+        img = img.contiguous(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    model.train()
+    times = []
+    for i in range(steps + 2):
+        t0 = time.perf_counter()
+        loss = cascade_loss(model(img), lab, resolution=resolution)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i >= 2:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def read_ms(data: Path, frames: int = 24) -> tuple[float, float]:
+    """Median ms per frame: the full read and the training read."""
+    from hd_gym.dataset import Dataset
+
+    ds = Dataset(data)
+    n = min(frames, len(ds))
+    full, light = [], []
+    for k in range(n):
+        t0 = time.perf_counter()
+        ds[k]
+        t1 = time.perf_counter()
+        ds.image_and_label(k)
+        t2 = time.perf_counter()
+        full.append(t1 - t0)
+        light.append(t2 - t1)
+    return 1e3 * statistics.median(full), 1e3 * statistics.median(light)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--data", type=Path, default=None)
+    args = ap.parse_args()
+    print(f"BICNet training step, batch {args.batch} at {args.size} px, {torch.get_num_threads()} "
+          f"torch threads, median of {args.steps}")  # fmt: skip
+    base = None
+    for res in ("nearest", "full"):
+        for cl in (False, True):
+            s = step_seconds(args.size, args.batch, args.steps, res, cl)
+            base = base or s
+            print(f"  loss {res:>7}, {'channels_last' if cl else 'contiguous':>13}: {s:.3f} s, "
+                  f"{args.batch / s:5.1f} images/s ({base / s:.2f}x)")  # fmt: skip
+    if args.data is not None:
+        full, light = read_ms(args.data)
+        print(f"reading a training frame: {full:.2f} ms whole frame, {light:.2f} ms image and "
+              f"label ({full / light:.1f}x)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -151,7 +151,8 @@ def add_parsers(subparsers: Any) -> None:
     p = subparsers.add_parser("train-policy", help="train a PPO landing policy on BennuHD-v0",
                               description="Train PPO (or MaskablePPO, needs sb3-contrib) on "
                               "the training sites, evaluating on a held-out site.")  # fmt: skip
-    p.add_argument("--algo", choices=("ppo", "maskable-ppo"), default="ppo")
+    p.add_argument("--algo", choices=("ppo", "maskable-ppo"), default="maskable-ppo",
+                   help="MaskablePPO (sb3-contrib, uses action_masks()) or plain PPO")
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--envs", type=int, default=4, help="parallel env processes")
     p.add_argument("--out", type=Path, required=True, help="run directory")

@@ -24,7 +24,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/ppo"))
     ap.add_argument("--replay-dir", type=Path, default=None)
-    ap.add_argument("--algo", default="ppo", choices=("ppo", "maskable-ppo"))
+    ap.add_argument("--algo", default="maskable-ppo", choices=("ppo", "maskable-ppo"))
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)

@@ -40,7 +40,16 @@ def test_evaluate_agents(tmp_path: Path) -> None:
 
 def test_train_ppo(tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
-    out = run_example("train_ppo.py", "--quick", "--warm-start", "greedy-uncertainty", "--out",
+    out = run_example("train_ppo.py", "--quick", "--algo", "ppo", "--warm-start",
+                      "greedy-uncertainty", "--out",
                       str(tmp_path / "ppo"), timeout=1200)  # fmt: skip
     assert "trained ppo" in out and (tmp_path / "ppo" / "final_model.zip").is_file()
     assert "| greedy |" in out  # scored against greedy on the validation split
+
+
+def test_train_maskable_ppo_is_the_default(tmp_path: Path) -> None:
+    pytest.importorskip("sb3_contrib")
+    out = run_example("train_ppo.py", "--quick", "--warm-start", "greedy", "--out",
+                      str(tmp_path / "mppo"), timeout=1200)  # fmt: skip
+    assert "trained maskable-ppo" in out and (tmp_path / "mppo" / "final_model.zip").is_file()
+    assert "| maskable-ppo:" in out and "| greedy |" in out

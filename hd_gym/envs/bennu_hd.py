@@ -389,6 +389,10 @@ class BennuHDEnv(gym.Env):
             weight = {True: cfg["reward_safe"], False: cfg["reward_unsafe"]}.get(
                 truly, cfg["reward_invalid"]
             )
+            if cfg["reward_mode"] == "expected":  # training signal: the outcome's expectation
+                es = float(self.expected_safety(target))
+                weight = es * cfg["reward_safe"] + (1.0 - es) * cfg["reward_unsafe"]
+                step_info["expected_safety_at_target"] = es
             reward += weight
             predicted = ps > 0.5
             called = predicted and ent <= self.entropy_threshold

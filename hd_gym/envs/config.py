@@ -26,6 +26,7 @@ __all__ = [
 
 SITES: tuple[str, ...] = ("nightingale", "kingfisher", "osprey", "sandpiper")
 SOURCES = ("render", "replay")
+REWARD_MODES = ("touchdown", "expected")
 UNCERTAINTY_MAPS = ("entropy", "epistemic")
 HAZARD_MODES = ("slope_roughness", "roughness_only")
 RENDERERS = ("pyrender", "raycast")
@@ -56,6 +57,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "reward_safe": 1.0,
     "reward_unsafe": -1.0,
     "reward_invalid": -1.0,
+    "reward_mode": "touchdown",
     "divert_cost": 0.01,
     "step_cost": 0.01,
     "checkpoint": None,
@@ -103,6 +105,10 @@ CONFIG_DOC: dict[str, str] = {
     "reward_safe": "reward for touching down on a truly safe cell",
     "reward_unsafe": "reward for touching down on a truly unsafe cell",
     "reward_invalid": "reward for touching down off the map / where ALHAT has no answer",
+    "reward_mode": "'touchdown' (the reward of the dispersed touchdown's ALHAT outcome) or "
+    "'expected' (training only: its expectation under the navigation dispersion, "
+    "P * reward_safe + (1 - P) * reward_unsafe with P the target's expected safety from the "
+    "truth map; a lower-variance signal, the info still reports the real touchdown)",
     "divert_cost": "cost per metre of lateral divert (subtracted every step)",
     "step_cost": "cost per decision (subtracted every step)",
     "checkpoint": "BICNet checkpoint path; None = the shipped default",
@@ -216,7 +222,7 @@ def make_config(overrides: Mapping[str, Any] | None = None, **kwargs: Any) -> di
     cfg = {**DEFAULT_CONFIG, **given}
     for key, choices in (("source", SOURCES), ("hazard_mode", HAZARD_MODES),
                          ("renderer", RENDERERS), ("device", DEVICES),
-                         ("render_mode", RENDER_MODES)):  # fmt: skip
+                         ("render_mode", RENDER_MODES), ("reward_mode", REWARD_MODES)):  # fmt: skip
         _choice(cfg, key, choices)
     cam = cfg["camera"]
     if not isinstance(cam, str) or cam.strip().lower() not in CAMERAS:

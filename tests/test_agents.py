@@ -422,11 +422,16 @@ def test_behaviour_clone_learns_the_teacher(tmp_path) -> None:
     assert same >= 4  # a uniform policy would match about 20 / G^2 times
 
 
-def test_maskable_ppo_needs_sb3_contrib() -> None:
+def test_maskable_ppo_needs_sb3_contrib(monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib.util
 
-    if importlib.util.find_spec("sb3_contrib") is not None:
-        pytest.skip("sb3-contrib is installed")
+    real = importlib.util.find_spec
+    # a dependency now, so hide it to check the error an incomplete install gets
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "sb3_contrib" else real(name, *a),
+    )
     with pytest.raises(ImportError, match="pip install sb3-contrib"):
         make_agent("maskable-ppo:model.zip")
     from agents.train import train_policy

@@ -152,27 +152,27 @@ def _real(cfg: dict, key: str, lo: float, hi: float, *, open_lo: bool = False) -
     return f
 
 
-def _sites(cfg: dict) -> None:
-    v = cfg["sites"]
-    names = (v,) if isinstance(v, str) else v
+def _names(cfg: dict, key: str, allowed: tuple[str, ...], *, empty: bool) -> tuple[str, ...]:
+    """``cfg[key]`` as a tuple of distinct lower-case names from ``allowed`` (a lone string is
+    one name); ``empty``: whether no name is allowed."""
+    v = cfg[key]
+    what = f"a {'' if empty else 'non-empty '}tuple of distinct names from {allowed}"
     try:
-        names = tuple(str(s).strip().lower() for s in names)
+        names = tuple(str(s).strip().lower() for s in ((v,) if isinstance(v, str) else v))
     except TypeError:
-        raise _bad("sites", v, f"a non-empty tuple of site names from {SITES}") from None
-    if not names or any(s not in SITES for s in names) or len(set(names)) != len(names):
-        raise _bad("sites", v, f"a non-empty tuple of distinct site names from {SITES}")
-    cfg["sites"] = names
+        raise _bad(key, v, what) from None
+    if (not names and not empty) or any(s not in allowed for s in names) or len(
+            set(names)) != len(names):  # fmt: skip
+        raise _bad(key, v, what)
+    return names
+
+
+def _sites(cfg: dict) -> None:
+    cfg["sites"] = _names(cfg, "sites", SITES, empty=False)
 
 
 def _uncertainty(cfg: dict) -> None:
-    v = cfg["uncertainty_maps"]
-    names = (v,) if isinstance(v, str) else v
-    try:
-        names = tuple(str(s).strip().lower() for s in names)
-    except TypeError:
-        raise _bad("uncertainty_maps", v, f"a tuple of names from {UNCERTAINTY_MAPS}") from None
-    if any(s not in UNCERTAINTY_MAPS for s in names) or len(set(names)) != len(names):
-        raise _bad("uncertainty_maps", v, f"a tuple of distinct names from {UNCERTAINTY_MAPS}")
+    names = _names(cfg, "uncertainty_maps", UNCERTAINTY_MAPS, empty=True)
     cfg["uncertainty_maps"] = tuple(m for m in UNCERTAINTY_MAPS if m in names)
 
 

@@ -71,6 +71,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         policy=args.policy,
         warm_start=args.warm_start,
         warm_start_steps=args.warm_start_steps,
+        extractor_kwargs={"state_conditioning": True} if args.state_conditioning else None,
     )
     print(json.dumps(asdict(res), indent=2))
     return 0
@@ -151,8 +152,12 @@ def add_parsers(subparsers: Any) -> None:
     p = subparsers.add_parser("train-policy", help="train a PPO landing policy on BennuHD-v0",
                               description="Train PPO (or MaskablePPO, needs sb3-contrib) on "
                               "the training sites, evaluating on a held-out site.")  # fmt: skip
-    p.add_argument("--algo", choices=("ppo", "maskable-ppo"), default="maskable-ppo",
-                   help="MaskablePPO (sb3-contrib, uses action_masks()) or plain PPO")
+    p.add_argument(
+        "--algo",
+        choices=("ppo", "maskable-ppo"),
+        default="maskable-ppo",
+        help="MaskablePPO (sb3-contrib, uses action_masks()) or plain PPO",
+    )
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--envs", type=int, default=4, help="parallel env processes")
     p.add_argument("--out", type=Path, required=True, help="run directory")
@@ -178,6 +183,11 @@ def add_parsers(subparsers: Any) -> None:
         choices=("cells", "cnn"),
         default="cells",
         help="cells: fully convolutional cell scores; cnn: CNN + dense head",
+    )
+    p.add_argument(
+        "--state-conditioning",
+        action="store_true",
+        help="cells policy: modulate the cell features by the state (FiLM)",
     )
     p.add_argument(
         "--warm-start",

@@ -21,7 +21,7 @@ from torch import nn
 
 __all__ = ["BennuCellScores", "BennuFeatures", "init_cell_policy", "policy_kwargs"]
 
-MAP_KEYS = ("safety", "entropy", "image")
+MAP_KEYS = ("safety", "entropy", "epistemic", "image")
 
 
 def _inputs(space: gym.spaces.Dict, map_keys: tuple[str, ...]) -> tuple[tuple[str, ...], int, int]:
@@ -105,6 +105,11 @@ class BennuCellScores(BaseFeaturesExtractor):
     With an empty policy MLP and :func:`init_cell_policy` the action logits start as these
     scores, so the policy is translation-equivariant like the greedy selector and learns far
     faster than a flattened CNN with a dense head.
+
+    ``state_conditioning=True`` modulates the cell features by the state (FiLM: a per-channel
+    scale ``1 + gamma(s)`` and shift ``beta(s)`` from the compressed state vector, zero at
+    initialisation), so one filter bank can score cells differently at 0.4 and 0.2 m
+    observation pixels or with little divert budget left.
     """
 
     def __init__(
@@ -115,6 +120,7 @@ class BennuCellScores(BaseFeaturesExtractor):
         channels: int = 24,
         state_dim: int = 32,
         map_keys: tuple[str, ...] = MAP_KEYS,
+        state_conditioning: bool = False,
     ) -> None:
         keys, size, n_state = _inputs(observation_space, map_keys)
         if size % grid_size:
@@ -145,11 +151,21 @@ class BennuCellScores(BaseFeaturesExtractor):
         self.state_net: nn.Module | None = None
         if has_state:
             self.state_net = nn.Sequential(nn.Linear(n_state, state_dim), nn.ReLU())
+        self.film: nn.Module | None = None
+        if state_conditioning:
+            if not has_state:
+                raise ValueError("state_conditioning needs a 'state' observation")
+            self.film = nn.Linear(n_state, 2 * c)
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         maps = torch.cat([observations[k].float() for k in self.map_keys], dim=1)
         coords = self.coords.expand(maps.shape[0], -1, -1, -1)
         h = self.trunk(torch.cat([maps, coords], dim=1))
+        if self.film is not None:
+            gamma, beta = self.film(_compressed_state(observations)).chunk(2, dim=1)
+            h = h * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
         parts = [self.score(h).flatten(1), h.mean(dim=(2, 3))]
         if self.state_net is not None:
             parts.append(self.state_net(_compressed_state(observations)))

@@ -258,6 +258,7 @@ def train_policy(
     make_env: Callable[..., Any] | None = None,
     verbose: int = 0,
     allow_test_sites: bool = False,
+    extractor_kwargs: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
 
@@ -270,7 +271,8 @@ def train_policy(
     ``batch_size`` are clamped so a short run does not collect far more than ``steps``.
     ``warm_start``: an agent name (e.g. ``"greedy-uncertainty"``) to imitate for
     ``warm_start_steps`` decisions on a training env before PPO (:func:`behaviour_clone`);
-    the PPO steps count on top of those.
+    the PPO steps count on top of those. ``extractor_kwargs`` go to the features extractor
+    (e.g. ``{"state_conditioning": True}`` for :class:`agents.policy.BennuCellScores`).
     """
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
@@ -319,7 +321,10 @@ def train_policy(
             "MultiInputPolicy",
             venv,
             policy_kwargs=policy_kwargs(
-                cnn_size=cnn_size, kind=policy, grid_size=_grid_size(venv)
+                cnn_size=cnn_size,
+                kind=policy,
+                grid_size=_grid_size(venv),
+                **dict(extractor_kwargs or {}),
             ),  # fmt: skip
             seed=seed,
             device=device,

@@ -134,3 +134,36 @@ def test_uncertainty_maps_config_and_the_observation() -> None:
         if maps == ("epistemic",):
             check_env(env.unwrapped, skip_render_check=True)
         env.close()
+
+
+def test_cell_scorer_state_conditioning_starts_as_the_plain_scorer() -> None:
+    import gymnasium as gym
+    import torch
+
+    from agents.policy import BennuCellScores
+
+    o = 32
+    img = gym.spaces.Box(0, 255, (1, o, o), np.uint8)
+    space = gym.spaces.Dict({"image": img, "safety": img, "entropy": img, "epistemic": img,
+                             "state": gym.spaces.Box(-1e4, 1e4, (8,), np.float32)})  # fmt: skip
+    torch.manual_seed(0)
+    plain = BennuCellScores(space, grid_size=8)
+    torch.manual_seed(0)
+    film = BennuCellScores(space, grid_size=8, state_conditioning=True)
+    assert plain.trunk[0].in_channels == 4 + 2  # the epistemic map is an input
+    rng = np.random.default_rng(0)
+    obs = {k: torch.as_tensor(rng.integers(0, 255, (2, 1, o, o)), dtype=torch.float32) / 255
+           for k in ("image", "safety", "entropy", "epistemic")}  # fmt: skip
+    obs["state"] = torch.as_tensor(rng.uniform(0, 50, (2, 8)), dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.allclose(plain(obs), film(obs))  # zero-initialised modulation
+        torch.nn.init.normal_(film.film.weight, std=0.1)
+        a = film(obs)[:, :64]
+        obs2 = {**obs, "state": obs["state"] * 2}
+        b = film(obs2)[:, :64]
+    assert not torch.allclose(a, b)  # the cell scores now depend on the state
+    loss = film(obs)[:, :64].sum()
+    loss.backward()
+    assert film.film.weight.grad is not None and film.film.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="state"):
+        BennuCellScores(gym.spaces.Dict({"safety": img}), grid_size=8, state_conditioning=True)

@@ -756,3 +756,14 @@ def test_forced_scene_and_seed_give_every_agent_the_same_start_and_dispersion() 
         env.reset(seed=0, options={"scene": {"site": "osprey"}})
     _, info = env.reset(seed=21)  # no forcing: the scene is drawn from the seed
     assert info["site"] == "osprey"
+
+
+def test_continuous_target_at_the_centre_with_a_tiny_budget_is_clamped() -> None:
+    # the centre pixel sees a point a few cm from the aim: with a 1 cm budget the divert is
+    # pulled back onto the budget circle (this once divided by a zero distance)
+    env = gym.make("BennuHDContinuous-v0", config={**QUICK, "divert_budget_m": 0.01})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    assert info["divert_m"] <= 0.01 + 1e-12
+    assert np.linalg.norm(info["target_xy"] - info["aim_xy"]) <= 0.01 + 1e-9
+    env.close()

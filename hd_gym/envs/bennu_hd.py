@@ -351,16 +351,17 @@ class BennuHDEnv(gym.Env):
         if cell is not None:  # a grid cell: the cell's aim point, clamped to the budget
             t, dist, clamp = self._targets(np.array([cell]))
             target, divert, clamped = t[0], float(dist[0]), bool(clamp[0])
+            wanted = float(self._cell_divert()[1][cell])  # the divert before the clamp
         else:  # a pixel (continuous action)
             e = v.index(px)
             target = v.points[e][:2].astype(np.float64) if v.valid[e] else aim.copy()
-            divert = float(np.linalg.norm(target - aim))
+            divert = wanted = float(np.linalg.norm(target - aim))
             clamped = divert > self._budget_left + 1e-9
             if clamped:
                 target = aim + (target - aim) * (self._budget_left / divert)
                 divert = self._budget_left
-        if clamped:
-            frac = divert / max(float(np.linalg.norm(self._unclamped(px, v) - aim)), 1e-300)
+        if clamped:  # clamped implies wanted > budget >= 0
+            frac = divert / wanted
             mid = 0.5 * (self.image_size - 1)  # views are centred on the aim point
             guess = (mid + (px[0] - mid) * frac, mid + (px[1] - mid) * frac)
             px = self._pixel_of_xy(target, guess)
@@ -414,13 +415,6 @@ class BennuHDEnv(gym.Env):
             self._view = self.source.view(self._level, target, self.np_random)
         self._last = {"aim_xy": aim, **step_info}
         return self._obs(), float(reward), bool(terminated), False, self._info(step_info, aim)
-
-    def _unclamped(self, px: tuple[int, int], v: View) -> np.ndarray:
-        """The aim point of pixel ``px`` before the budget clamp."""
-        if px == tuple(int(c) for c in self._centers[self._center_cell]):
-            return self._aim()
-        e = v.index(px)
-        return v.points[e][:2].astype(np.float64) if v.valid[e] else self._aim()
 
     def render(self) -> np.ndarray | None:
         """The rgb_array panel (image, safety, entropy; ground truth after touchdown)."""

@@ -1,6 +1,6 @@
 """Rendered frames of the four sites beside the two real OCAMS images, with grey statistics.
 
-    python examples/realism_figure.py --out docs/realism.png [--size 512]
+    python examples/realism_figure.py --out docs/realism.jpg [--size 512]
 
 Each site is rendered near-nadir (10 deg) at a 5 cm-class GSD with the sun at 45-60 deg
 incidence, through the default photometry (Lommel-Seeliger, albedo 0.044, auto exposure,
@@ -24,7 +24,7 @@ from hd_gym.scene import Scene, Sun
 def main() -> None:
     """Render, compare and save the figure (and print the statistics as JSON)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs/realism.png")
+    ap.add_argument("--out", default="docs/realism.jpg")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--renderer", default="pyrender")
     ap.add_argument("--gamma", type=float, default=Photometry().gamma)

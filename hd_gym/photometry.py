@@ -17,7 +17,7 @@ auto-exposed images), a tone curve ``DN = target * (DN_lin / target)^(1 / gamma)
 keeps the target fixed, photon (shot) noise for a ``full_well_e`` detector (Gaussian
 limit) with Gaussian read noise, and 8-bit quantisation. ``gamma = 0.5`` was tuned so
 that rendered frames match the grey-level statistics of the real OCAMS images in
-``docs/realism.png`` (mean ~33-38 vs 33-43, median ~23-27 vs 16-22); with a linear
+``docs/realism.jpg`` (mean ~33-38 vs 33-43, median ~23-27 vs 16-22); with a linear
 response (``gamma = 1``) the fines between boulders come out about three times too
 bright, because the DEM does not resolve the sub-centimetre roughness whose shadows
 darken the real regolith. The noise draws come from the caller's generator, so a seed

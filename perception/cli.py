@@ -2,7 +2,7 @@
 
 bennu-hd evaluate --checkpoint PATH|default --data DIR [--mode M] --out DIR [--name N]
 bennu-hd experiments --data-root runs/data --runs runs --out docs/results [--epochs N]
-bennu-hd real-images --out docs/real_images.png [--checkpoint PATH|default]
+bennu-hd real-images --out docs/real_images.jpg [--checkpoint PATH|default]
 bennu-hd ship-checkpoint RUN/last.pt --provenance "COMMAND"   writes the packaged default
 """
 

@@ -102,7 +102,7 @@ class BennuHDEnv(gym.Env):
         self._episode: EpisodeScene | None = None
         self._view: View | None = None
         self._divert_view: View | None = None
-        self._divert: tuple[np.ndarray, np.ndarray] | None = None
+        self._divert: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._level = 0
         self._budget_left = float(cfg["divert_budget_m"])
         self._done = False
@@ -207,8 +207,9 @@ class BennuHDEnv(gym.Env):
     def _aim(self) -> np.ndarray:
         return np.asarray(self.current_view.center_xy, np.float64)
 
-    def _cell_divert(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per cell: whether its centre pixel sees the surface, and its divert distance.
+    def _cell_divert(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per cell: whether its centre pixel sees the surface, its divert distance and its
+        aim point (the hold cell: the aim itself).
 
         Computed once per view (action_masks() and step() both ask).
         """
@@ -226,28 +227,20 @@ class BennuHDEnv(gym.Env):
         self._divert_view, self._divert = v, (seen, np.where(seen, d, np.inf), xy)
         return self._divert
 
-    def _targets(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Aim points of allowed ``cells`` (n, 2), their divert (n,) and whether each was
-        pulled back onto the divert-budget circle (n,)."""
-        seen, d, xy = self._cell_divert()
-        aim = self._aim()
-        t = np.where(seen[cells, None], xy[cells], aim)
-        dist = np.where(seen[cells], d[cells], 0.0)
-        clamped = dist > self._budget_left + 1e-9
-        frac = np.where(clamped, self._budget_left / np.maximum(dist, 1e-300), 1.0)
-        t = aim + (t - aim) * frac[:, None]
-        return t, np.where(clamped, self._budget_left, dist), clamped
+    def _targets(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Aim points (n, 2) and diverts (n,) of allowed ``cells``: an allowed cell sees the
+        surface within the budget left (the hold cell is the aim itself), so none is clamped."""
+        _, d, xy = self._cell_divert()
+        return xy[cells], d[cells]
 
     def action_masks(self) -> np.ndarray:
         """bool (G*G,): cells that see the surface within the divert budget left.
 
-        The cell holding the image centre is always allowed (a divert beyond the budget to it
-        is pulled back onto the budget circle).
+        The hold cell ``(G // 2, G // 2)`` targets the aim itself (divert 0), so it is always
+        allowed.
         """
         seen, d, _ = self._cell_divert()
-        mask = seen & (d <= self._budget_left + 1e-9)
-        mask[self._center_cell] = True
-        return mask
+        return seen & (d <= self._budget_left + 1e-9)
 
     def _nearest_allowed(self, cell: int, mask: np.ndarray) -> int:
         g = self.grid_size
@@ -257,11 +250,10 @@ class BennuHDEnv(gym.Env):
         return int(allowed[np.argmin(dr * dr + dc * dc)])  # ties: lowest index
 
     def _nearest_valid_pixel(self, px: tuple[int, int]) -> tuple[int, int]:
-        """The stored pixel nearest ``px`` that sees the surface (``px`` itself live)."""
+        """``px`` when its map entry sees the surface, else the nearest stored pixel that does."""
         v = self.current_view
-        e = v.index(px)
-        if v.valid[e]:
-            return v.pixel(e) if v.stride > 1 else px
+        if v.valid[v.index(px)]:
+            return px
         rr, cc = np.nonzero(v.valid)
         rr, cc = rr * v.stride + v.offset, cc * v.stride + v.offset
         k = int(np.argmin((rr - px[0]) ** 2 + (cc - px[1]) ** 2))
@@ -348,23 +340,22 @@ class BennuHDEnv(gym.Env):
         v = self.current_view
         aim = self._aim()
         cell = extra.pop("_cell", None)
-        if cell is not None:  # a grid cell: the cell's aim point, clamped to the budget
-            t, dist, clamp = self._targets(np.array([cell]))
-            target, divert, clamped = t[0], float(dist[0]), bool(clamp[0])
-            wanted = float(self._cell_divert()[1][cell])  # the divert before the clamp
-        else:  # a pixel (continuous action)
+        clamped = False
+        if cell is not None:  # an allowed grid cell: its aim point, within the budget
+            t, dist = self._targets(np.array([cell]))
+            target, divert = t[0].copy(), float(dist[0])
+        else:  # a pixel (continuous action), pulled back onto the budget circle if beyond it
             e = v.index(px)
             target = v.points[e][:2].astype(np.float64) if v.valid[e] else aim.copy()
             divert = wanted = float(np.linalg.norm(target - aim))
             clamped = divert > self._budget_left + 1e-9
-            if clamped:
-                target = aim + (target - aim) * (self._budget_left / divert)
+            if clamped:  # wanted > budget >= 0
+                frac = self._budget_left / wanted
+                target = aim + (target - aim) * frac
                 divert = self._budget_left
-        if clamped:  # clamped implies wanted > budget >= 0
-            frac = divert / wanted
-            mid = 0.5 * (self.image_size - 1)  # views are centred on the aim point
-            guess = (mid + (px[0] - mid) * frac, mid + (px[1] - mid) * frac)
-            px = self._pixel_of_xy(target, guess)
+                mid = 0.5 * (self.image_size - 1)  # views are centred on the aim point
+                guess = (mid + (px[0] - mid) * frac, mid + (px[1] - mid) * frac)
+                px = self._pixel_of_xy(target, guess)
         self._budget_left = max(self._budget_left - divert, 0.0)
         reward = -cfg["divert_cost"] * divert - cfg["step_cost"]
         g, k = self.grid_size, self._cell_px
@@ -373,7 +364,7 @@ class BennuHDEnv(gym.Env):
         ps, ent = float(v.prob_safe[e]), float(v.entropy[e])
         step_info: dict[str, Any] = {
             **extra,
-            "target_cell": int(cell_px if cell is None or clamped else cell),
+            "target_cell": int(cell_px if cell is None else cell),
             "target_px": (int(px[0]), int(px[1])),
             "target_xy": target.copy(),
             "divert_m": divert,

@@ -59,7 +59,8 @@ def render_panel(
 ) -> np.ndarray:
     """The H x W x 3 uint8 panel of ``view`` (ground-truth overlay when ``done``)."""
     size = PANEL_SIZE
-    scale = size / view.image.shape[0]
+    # target and touchdown are image pixels; the maps may be on a lattice (the replay store)
+    scale = size / (view.stride * view.valid.shape[0])
     image = viz.to_rgb(viz.fit(view.image, size))
     if done:
         called = (view.prob_safe > 0.5) & (view.entropy <= entropy_threshold)

@@ -42,6 +42,7 @@ from tqdm import tqdm
 from agents import stats
 from agents.registry import make_agent, make_bennu_env
 from agents.selectors import state_fields
+from agents.stats import wilson_interval  # re-exported: the benchmark's second column
 
 __all__ = [
     "BREAKDOWN_FIELDS",
@@ -62,11 +63,6 @@ __all__ = [
 
 BREAKDOWN_FIELDS = ("gsd_m", "viewing_angle_deg", "visibility_ratio", "sun_incidence_deg")
 N_BOOT = 10_000
-
-
-def wilson_interval(successes: int, n: int) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion; (nan, nan) for n = 0."""
-    return stats.wilson_interval(successes, n)
 
 
 @dataclass
@@ -431,11 +427,10 @@ def run_benchmark(
         if identical and name != ref:
             y = np.array([r["landed_safe"] for r in recs], float)
             y0 = np.array([r["landed_safe"] for r in records[ref]], float)
-            reps = (stats.bootstrap_replicates(scene_ids, y, draws)
-                    - stats.bootstrap_replicates(scene_ids, y0, draws))  # fmt: skip
-            lo, hi = (float(v) for v in np.quantile(reps, [0.025, 0.975]))
-            s["paired_diff_vs_ref"] = {"reference": ref, "diff": float(np.mean(y - y0)),
-                                       "ci95": [lo, hi]}  # fmt: skip
+            # the same draws as summarize's (they depend only on the scenes and the seed)
+            pd = stats.paired_difference(scene_ids, y, y0, n_boot=N_BOOT, seed=seed)
+            s["paired_diff_vs_ref"] = {"reference": ref, "diff": pd.estimate,
+                                       "ci95": [pd.lo, pd.hi]}  # fmt: skip
         summary[name] = s
     return BenchmarkResults(
         split=sp.to_dict(),

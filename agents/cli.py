@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from hd_gym.cliutil import env_kv, site_choice
+from hd_gym.protocol import DEFAULT_SPLITS, SPLIT_NAMES
 
 __all__ = ["add_parsers", "cmd_benchmark", "cmd_train_policy", "env_overrides"]
 
@@ -134,7 +135,7 @@ def demo_episodes(
     from agents.registry import parse_agent_list
     from hd_gym.protocol import Split
 
-    demo = Split("demo", (site,), 3000)
+    demo = Split("demo", (site,), DEFAULT_SPLITS["test"].seed)
     res = run_benchmark(parse_agent_list(agents), split=demo, scenes=episodes,
                         episodes_per_scene=1, seed=seed, env_kwargs=env or {}, examples=1,
                         progress=progress)  # fmt: skip
@@ -167,7 +168,8 @@ def add_parsers(subparsers: Any) -> None:
         default=("nightingale", "kingfisher"),
         help="comma-separated training sites (the protocol's train split)",
     )
-    p.add_argument("--eval-site", type=site_choice, default="osprey",
+    p.add_argument("--eval-site", type=site_choice,
+                   default=DEFAULT_SPLITS["validation"].sites[0],
                    help="validation site that checkpoints are chosen on (never the test "
                    "site, sandpiper)")  # fmt: skip
     p.add_argument("--eval-replay-dir", type=Path, default=None,
@@ -215,7 +217,7 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument(
         "--split",
         default="test",
-        choices=("train", "validation", "test"),
+        choices=SPLIT_NAMES,
         help="protocol split (test = sandpiper: report only, never tune on it)",
     )
     p.add_argument("--scenes", type=int, default=None,

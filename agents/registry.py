@@ -41,7 +41,7 @@ AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
 #: parameters of the risk-aware selectors, chosen on the validation split
 #: (scripts/tune_selectors.py, docs/results/selector_tuning.md)
 EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.005, "sigma_scale": 2.0}
-LCB_KW: dict[str, float] = {"divert_weight": 0.005, "sigma_scale": 2.0, "lower_bound": 0.5}
+LCB_KW: dict[str, float] = {**EXPECTED_SAFETY_KW, "lower_bound": 0.5}
 MODEL_PREFIXES = ("ppo", "maskable-ppo")
 
 

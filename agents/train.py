@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from agents.registry import require_sb3_contrib
+from hd_gym.protocol import DEFAULT_SPLITS
 
 __all__ = [
     "ALGOS",
@@ -43,8 +44,8 @@ __all__ = [
 ]
 
 ALGOS = ("ppo", "maskable-ppo")
-TRAIN_SITES = ("nightingale", "kingfisher")  # the protocol's train split
-EVAL_SITE = "osprey"  # the protocol's validation split
+TRAIN_SITES = DEFAULT_SPLITS["train"].sites
+EVAL_SITE = DEFAULT_SPLITS["validation"].sites[0]
 PPO_DEFAULTS: dict[str, Any] = {
     "learning_rate": 3e-4,
     "n_steps": 128,
@@ -291,15 +292,13 @@ def train_policy(
     train_kw.setdefault("sites", tuple(train_sites))
     eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
         **train_kw, "sites": (eval_site,)}  # fmt: skip
-    from hd_gym.protocol import DEFAULT_SPLITS
-
     test_sites = set(DEFAULT_SPLITS["test"].sites)
     for label, kw in (("evaluation", eval_kw), ("training", train_kw)):
         used = set(kw.get("sites") or ())
         if used & test_sites and not allow_test_sites:
             raise ValueError(f"the {label} env uses the test site(s) {sorted(used & test_sites)}: "
-                             "checkpoints are chosen on the validation split (osprey) and the "
-                             "test site is only benchmarked (docs/benchmark.md); pass "
+                             f"checkpoints are chosen on the validation split ({EVAL_SITE}) "
+                             "and the test site is only benchmarked (docs/benchmark.md); pass "
                              "allow_test_sites=True for another protocol")  # fmt: skip
 
     hp = {**PPO_DEFAULTS, **dict(algo_kwargs or {})}

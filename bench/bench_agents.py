@@ -31,7 +31,7 @@ class _TruthEnv:
     """Just enough env for the oracle: a config and every action's expected safety, computed
     like the env's (a 1024 x 1024 truth map, the default 0.3 m dispersion)."""
 
-    def __init__(self, label: np.ndarray, grid_size: int, image_size: int) -> None:
+    def __init__(self, grid_size: int, image_size: int) -> None:
         from hd_gym.envs.truth import TruthMap
 
         rng = np.random.default_rng(1)
@@ -82,7 +82,6 @@ def main() -> None:
     g, s, img = args.grid_size, args.obs_size, args.image_size
     obs = _obs(rng, s)
     batch = batch_observations([_obs(rng, s) for _ in range(8)])
-    label = (rng.random((img, img)) < 0.7).astype(np.uint8)
     kw = {"grid_size": g, "image_size": img, "nav_sigma_m": 0.3}
     selectors = {
         "random": RandomSelector(seed=0, **kw),
@@ -90,14 +89,14 @@ def main() -> None:
         "greedy": GreedySelector(use_uncertainty=False, **kw),
         "greedy-uncertainty": GreedySelector(use_uncertainty=True, **kw),
         "greedy-mean": GreedySelector(use_uncertainty=True, footprint="mean", **kw),
-        "oracle": OracleSelector(env=_TruthEnv(label, g, img), **kw),
+        "oracle": OracleSelector(env=_TruthEnv(g, img), **kw),
     }
     print(f"obs {s} x {s}, grid {g} x {g}, image {img} px; median of {args.repeats}")
     print(f"{'agent':>20} {'1 obs ms':>10} {'8 obs ms':>10}")
     for name, sel in selectors.items():
         one = _median_ms(lambda sel=sel: sel.predict(obs), args.repeats)
         if name == "oracle":
-            eight = math.nan  # one env: one label map per decision
+            eight = math.nan  # one env: one set of expected safeties per decision
         else:
             eight = _median_ms(lambda sel=sel: sel.predict(batch), max(args.repeats // 4, 5))
         print(f"{name:>20} {one:>10.3f} {eight:>10.3f}")

@@ -551,12 +551,17 @@ class Dataset:
         """Path of one file of frame ``index`` (``suffix``: ``.png``, ``.json``, ...)."""
         return self.root / "frames" / f"{frame_stem(index)}{suffix}"
 
-    def __getitem__(self, index: int) -> StoredFrame:
+    def _frame(self, index: int) -> int:
+        """``index`` as a frame number in [0, len) (negative counts from the end)."""
         if not isinstance(index, (int, np.integer)):
             raise TypeError(f"dataset indices are integers, got {type(index).__name__}")
         k = int(index) + (self._n if index < 0 else 0)
         if not 0 <= k < self._n:
             raise IndexError(f"frame {index} out of range for a dataset of {self._n} frames")
+        return k
+
+    def __getitem__(self, index: int) -> StoredFrame:
+        k = self._frame(index)
         jp = self.path(k, ".json")
         if not jp.is_file():
             raise DatasetFrameError(jp, "missing (frame not generated; re-run generate)")
@@ -583,9 +588,7 @@ class Dataset:
     def image_and_label(self, index: int, mode: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``index``'s image and the label of ``mode`` (default the dataset's), reading
         those two files only (what training needs; ``self[index]`` reads every file)."""
-        k = int(index) + (self._n if index < 0 else 0)
-        if not 0 <= k < self._n:
-            raise IndexError(f"frame {index} out of range for a dataset of {self._n} frames")
+        k = self._frame(index)
         m = mode or self.mode
         if m not in MODES:
             raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")

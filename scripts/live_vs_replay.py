@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.benchmark import agreement, load_json, run_benchmark, write_json
+from agents.registry import parse_agent_list
 
 
 def main() -> None:
@@ -38,7 +39,7 @@ def main() -> None:
     ap.add_argument("--live-json", type=Path, default=None, help="reuse this live run")
     ap.add_argument("--out", type=Path, required=True, help="output path without suffix")
     args = ap.parse_args()
-    names = [a.strip() for a in args.agents.split(",") if a.strip()]
+    names = parse_agent_list(args.agents)
     full = load_json(args.replay_json)
     if args.live_json is not None and args.live_json.exists():
         live = load_json(args.live_json)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.registry import LCB_KW
 from agents.selectors import mc_spread
 from hd_gym.dataset import Dataset
 from perception import load_default, mc_predict
@@ -32,7 +33,7 @@ from perception.calibration import (
 )
 from perception.metrics import expected_calibration_error
 
-LCB_K = 0.5  # the lcb selector's bound, chosen on validation by landing outcome
+LCB_K = LCB_KW["lower_bound"]  # the lcb selector's bound, chosen on validation
 
 
 def maps(model, root: Path) -> dict[str, np.ndarray]:
@@ -40,10 +41,10 @@ def maps(model, root: Path) -> dict[str, np.ndarray]:
     ds = Dataset(root)
     out: dict[str, list] = {"p": [], "h": [], "mi": [], "y": []}
     for k in range(len(ds)):
-        f = ds[k]
-        res = mc_predict(model, f.image, samples=8, seed=k)
+        image, label = ds.image_and_label(k)
+        res = mc_predict(model, image, samples=8, seed=k)
         for key, a in (("p", res.prob_safe), ("h", res.entropy), ("mi", res.mutual_info),
-                       ("y", f.label)):  # fmt: skip
+                       ("y", label)):  # fmt: skip
             out[key].append(np.asarray(a).ravel())
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -55,7 +56,7 @@ def main() -> None:
     ap.add_argument("--tag", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    model, meta = load_default()
+    model, _ = load_default()
     data = {"osprey (validation)": maps(model, args.val),
             "sandpiper (test)": maps(model, args.test),
             "TAG descent": maps(model, args.tag)}  # fmt: skip

@@ -130,7 +130,13 @@ def test_an_agent_against_its_twin_differs_by_exactly_zero(store: Path) -> None:
 
 
 def test_a_store_of_another_split_is_refused(store: Path) -> None:
-    with pytest.raises(ValueError, match="sites|split"):
+    # the sites match, the split does not: the benchmark itself refuses
+    other = Split("other", ("sandpiper",), 3000)
+    with pytest.raises(ValueError, match="holds the 'test' split"):
+        run_benchmark(["nadir"], split=other, env_kwargs=_env(store), progress=False,
+                      examples=0)  # fmt: skip
+    # another split's sites are not in the store at all: the source refuses
+    with pytest.raises(ValueError, match="sites"):
         run_benchmark(["nadir"], split="validation", env_kwargs=_env(store), progress=False,
                       examples=0)  # fmt: skip
 

@@ -184,9 +184,16 @@ def test_pack_unpack_roundtrip(shape: tuple[int, int]) -> None:
     back = unpack(bits, shape[1])
     assert back.dtype == bool and back.shape == shape
     np.testing.assert_array_equal(back, mask)
-    # a TruthMap rebuilt from the packed bits answers the same
-    valid = np.ones(shape, bool)
-    a = TruthMap(mask, valid, 0.0, 0.0, RES)
-    b = TruthMap(unpack(pack(mask), shape[1]), unpack(pack(valid), shape[1]), 0.0, 0.0, RES)
-    i, j = shape[0] // 2, shape[1] // 2
-    assert a.safe_at(np.array([j * RES, i * RES])) is b.safe_at(np.array([j * RES, i * RES]))
+    # a TruthMap over the packed bits (the replay store's, never unpacked whole) answers
+    # every cell and the expected safety as one built from the masks
+    valid = rng.random(shape) < 0.9
+    a = TruthMap(mask & valid, valid, 0.0, 0.0, RES)
+    b = TruthMap.packed(pack(mask & valid), pack(valid), shape[1], 0.0, 0.0, RES)
+    for i in range(shape[0]):
+        for j in range(shape[1]):
+            p = np.array([j * RES, i * RES])
+            assert a.safe_at(p) is b.safe_at(p)
+    pts = rng.uniform(-RES, RES * max(shape), (20, 2))
+    np.testing.assert_allclose(b.expected_safety(pts, 2 * RES), a.expected_safety(pts, 2 * RES),
+                               atol=1e-12)  # fmt: skip
+    assert b._safe is None  # answered from the bits

@@ -371,7 +371,9 @@ def write_report(
             rows = [_example_panel(ex, ev.threshold) for ex in ev.examples]
             width = max(r.shape[1] for r in rows)
             panel = viz.grid([*rows, _legend(width)], 1)
-            paths[f"examples/{key}"] = viz.save_png(out / f"{slug}_examples.jpg", panel)  # JPEG: photographic
+            paths[f"examples/{key}"] = viz.save_png(
+                out / f"{slug}_examples.jpg", panel
+            )  # JPEG: photographic
         extra = ", ".join(f"{k} {v:.4g}" for k, v in ev.extra.items() if k != "pixels")
         md.append(
             f"- **{key}**: {len(ev.per_image)} frames of `{ev.dataset}`, {ev.samples} MC "

@@ -11,8 +11,12 @@ the paper's metrics (Section "Metric Definitions"), each in four variants:
 
 Beyond the paper it reports expected calibration error, the AUROC of entropy as a detector of
 errors and PAvPU, and per-image metrics with each frame's GSD, viewing angle and visibility
-ratio. :func:`write_report` writes JSON, Markdown, per-image plots and qualitative panels
-(image, without uncertainty, with uncertainty, entropy) in the paper's colours.
+ratio; and segmentation skill: the AUROC of P(safe) for the safe label, the area under its
+precision-coverage curve, the same for the grid ceilings (:func:`perception.metrics.grid_ceiling`:
+the best a map with BICNet's 1/8 and 1/4 output grids can do on the labels) and all of it in
+bins of GSD. :func:`write_report` writes JSON, Markdown, per-image plots, precision-coverage
+plots and qualitative panels (image, without uncertainty, with uncertainty, entropy) in the
+paper's colours.
 """
 
 from __future__ import annotations
@@ -32,12 +36,15 @@ from hd_gym import viz
 from hd_gym.dataset import MODES, Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import BICNet
+from perception.calibration import PrecisionCoverage, precision_coverage, precision_coverage_png
 from perception.mc import LN2, mc_predict, screen
 from perception.metrics import (
     IGNORE_LABEL,
     SafetyCounts,
+    auroc,
     error_detection_auroc,
     expected_calibration_error,
+    grid_ceiling,
     pavpu,
 )
 
@@ -47,11 +54,14 @@ __all__ = [
     "Evaluation",
     "evaluate",
     "markdown_table",
+    "skill_markdown",
     "write_report",
 ]
 
 VARIANTS = ("without", "with", "without_noshadow", "with_noshadow")
 METRICS = ("precision", "sensitivity", "accuracy", "miou")
+# BICNet's output grids: its classifier runs at 1/8 and the logits are upsampled via 1/4
+CEILINGS = (("1/8", 8), ("1/4", 4))
 PER_IMAGE_AXES = (
     ("gsd_m", "GSD (m/px)"),
     ("viewing_angle_deg", "viewing angle (deg)"),
@@ -108,8 +118,10 @@ class Evaluation:
     """Everything :func:`evaluate` measured on one dataset.
 
     ``pooled[variant]`` holds the paper's metrics over all pixels of all frames (fractions);
-    ``per_image`` one row per frame (metadata plus ``<variant>/<metric>``); ``extra`` the
-    beyond-the-paper scores; ``examples`` the maps of a few frames for qualitative panels.
+    ``per_image`` one row per frame (metadata, ``<variant>/<metric>`` and ``auroc``); ``extra``
+    the beyond-the-paper scores (see :func:`evaluate`); ``by_gsd`` the segmentation-skill
+    scores in bins of GSD; ``examples`` the maps of a few frames for qualitative panels;
+    ``curves`` the precision-coverage curves of P(safe) and the ceilings (for plots).
     """
 
     dataset: str
@@ -118,11 +130,13 @@ class Evaluation:
     threshold: float
     pooled: dict[str, dict[str, float]]
     per_image: list[dict[str, Any]]
-    extra: dict[str, float]
+    extra: dict[str, Any]
     examples: list[dict[str, Any]] = field(default_factory=list, repr=False)
+    by_gsd: list[dict[str, Any]] = field(default_factory=list)
+    curves: dict[str, PrecisionCoverage] = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form (without the example maps)."""
+        """JSON-ready form (without the example maps and the curves)."""
         return {
             "dataset": self.dataset,
             "mode": self.mode,
@@ -131,6 +145,7 @@ class Evaluation:
             "frames": len(self.per_image),
             "pooled": self.pooled,
             "extra": self.extra,
+            "by_gsd": self.by_gsd,
             "per_image": self.per_image,
         }
 
@@ -164,6 +179,62 @@ def _row_metrics(counts: dict[str, SafetyCounts]) -> dict[str, float]:
     return row
 
 
+def _fraction(mask: np.ndarray) -> float:
+    return float(np.mean(mask)) if mask.size else math.nan
+
+
+def _gsd_bins(gsd: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bin edges (frame GSDs at the quantiles) and each frame's bin (-1 where GSD is NaN).
+
+    Edges are the ``inverted_cdf`` quantiles ``0, 1/bins, ..., 1`` of the finite GSDs, repeated
+    ones merged, so they are frames' own GSDs and no bin is empty; bin ``b`` is
+    ``[edges[b], edges[b + 1])``, the last one closed.
+    """
+    idx = np.full(gsd.shape, -1, np.int64)
+    finite = np.isfinite(gsd)
+    if not finite.any():
+        return np.zeros(0), idx
+    q = np.linspace(0.0, 1.0, bins + 1)
+    edges = np.unique(np.quantile(gsd[finite], q, method="inverted_cdf"))
+    if edges.size == 1:
+        edges = np.repeat(edges, 2)
+    idx[finite] = np.searchsorted(edges[1:-1], gsd[finite], side="right")
+    return edges, idx
+
+
+def _by_gsd(
+    gsd: np.ndarray,
+    bins: int,
+    frame: np.ndarray,
+    p: np.ndarray,
+    lab: np.ndarray,
+    ceil: dict[str, np.ndarray],
+) -> list[dict[str, Any]]:
+    """Per-GSD-bin scores on the sampled pixels (``frame``: each pixel's frame index)."""
+    edges, idx = _gsd_bins(gsd, bins)
+    rows: list[dict[str, Any]] = []
+    for b in range(edges.size - 1):
+        members = np.flatnonzero(idx == b)
+        sel = np.isin(frame, members)
+        y, pb = lab[sel], p[sel]
+        safe = y == 1
+        row: dict[str, Any] = {
+            "gsd_lo": float(edges[b]),
+            "gsd_hi": float(edges[b + 1]),
+            "frames": int(members.size),
+            "pixels": int(sel.sum()),
+            "safe_prior": _fraction(safe),
+            "accuracy": _fraction((pb > 0.5) == safe),
+            "auroc": auroc(pb, y),
+        }
+        for key, f in CEILINGS:
+            c = ceil[key][sel]
+            row[f"ceiling_1_{f}_auroc"] = auroc(c, y)
+            row[f"ceiling_1_{f}_accuracy"] = _fraction((c > 0.5) == safe)
+        rows.append(row)
+    return rows
+
+
 def evaluate(
     model: BICNet,
     dataset: str | os.PathLike[str],
@@ -175,17 +246,38 @@ def evaluate(
     examples: int = 4,
     progress: bool = True,
     max_pixels_extra: int = 4_000_000,
+    gsd_bins: int = 4,
 ) -> Evaluation:
     """Score ``model`` (MC dropout, ``samples`` passes) on every frame of ``dataset``.
 
     ``threshold`` is the entropy threshold (nats) for screening, normally the checkpoint's
     ``entropy_threshold``; ``mode`` the hazard mode of the labels (default the dataset's). The
     MC masks of frame ``k`` are seeded with ``seed + k``, so results are reproducible.
-    ``examples`` frames, evenly spaced, keep their maps for qualitative panels. The extra scores
-    use a seeded subsample of at most ``max_pixels_extra`` labelled pixels.
+    ``examples`` frames, evenly spaced, keep their maps for qualitative panels.
+
+    ``extra`` holds scores on a seeded subsample of at most ``max_pixels_extra`` labelled
+    pixels (the same number from each frame, as far as it has them): ``ece``,
+    ``auroc_entropy_error``, ``pavpu``; ``auroc`` (of the MC-mean P(safe) for the safe label)
+    and ``precision_coverage_area`` (the area under the precision-coverage curve of P with
+    every pixel called in decreasing P, :func:`perception.calibration.precision_coverage`; a
+    constant score gets the safe prior); ``safe_prior`` (safe fraction of the sampled
+    pixels); ``pixels`` (the sample size); and ``ceiling`` = ``{"1/8": ..., "1/4": ...}``, the
+    :func:`perception.metrics.grid_ceiling` of each frame's labels on BICNet's two output
+    grids, each with ``auroc`` and ``precision_coverage_area`` on the sampled pixels and
+    ``accuracy`` (ceiling > 0.5 against the label) over all labelled pixels. The accuracy of
+    P > 0.5 itself is ``pooled["without"]["accuracy"]``.
+
+    ``by_gsd`` splits the sampled pixels by their frame's GSD into at most ``gsd_bins``
+    quantile bins of frames (see :func:`_gsd_bins`; frames without a GSD are left out): per
+    bin ``gsd_lo``, ``gsd_hi``, ``frames``, ``pixels``, ``safe_prior``, ``accuracy`` (P > 0.5),
+    ``auroc`` and ``ceiling_1_8_auroc``, ``ceiling_1_8_accuracy``, ``ceiling_1_4_auroc``,
+    ``ceiling_1_4_accuracy``, all on the sampled pixels. Each per-image row has ``auroc``
+    over all its labelled pixels (NaN unless it has both classes).
     """
     if not math.isfinite(threshold) or not 0.0 <= threshold <= LN2 + 1e-6:
         raise ValueError(f"threshold must be an entropy in [0, ln 2] nats, got {threshold}")
+    if isinstance(gsd_bins, bool) or not isinstance(gsd_bins, (int, np.integer)) or gsd_bins < 1:
+        raise ValueError(f"gsd_bins must be a positive integer, got {gsd_bins!r}")
     ds, mode = _open(dataset, mode)
     n = len(ds)
     keep = set(np.linspace(0, n - 1, examples).round().astype(int).tolist()) if examples else set()
@@ -194,7 +286,9 @@ def evaluate(
     picks: list[dict[str, Any]] = []
     rng = np.random.default_rng(seed)
     per_frame_budget = max(1, max_pixels_extra // n)
-    samp_p, samp_e, samp_l = [], [], []
+    samp_p, samp_e, samp_l, samp_k = [], [], [], []
+    samp_c: dict[str, list[np.ndarray]] = {key: [] for key, _ in CEILINGS}
+    ceil_totals = {key: SafetyCounts() for key, _ in CEILINGS}
     for k in tqdm(range(n), desc=f"evaluate {ds.root.name}", unit="frame", disable=not progress):
         f = ds[k]
         label = f.labels[mode]
@@ -210,6 +304,9 @@ def evaluate(
         }
         for v in VARIANTS:
             totals[v] = totals[v] + counts[v]
+        ceil = {key: grid_ceiling(label, f) for key, f in CEILINGS}
+        for key, c in ceil.items():
+            ceil_totals[key] = ceil_totals[key] + SafetyCounts.from_arrays(c > 0.5, label)
         meta = f.metadata
         row: dict[str, Any] = {
             "index": k,
@@ -221,6 +318,7 @@ def evaluate(
             else math.nan,
         }
         row.update(_row_metrics(counts))
+        row["auroc"] = auroc(res.prob_safe, label)
         rows.append(row)
         lab_idx = np.flatnonzero(label.ravel() != IGNORE_LABEL)
         if lab_idx.size:
@@ -228,6 +326,9 @@ def evaluate(
             samp_p.append(res.prob_safe.ravel()[take])
             samp_e.append(res.entropy.ravel()[take])
             samp_l.append(label.ravel()[take])
+            samp_k.append(np.full(take.size, k, np.int64))
+            for key, c in ceil.items():
+                samp_c[key].append(c.ravel()[take])
         if k in keep:
             picks.append(
                 {
@@ -243,16 +344,38 @@ def evaluate(
                 }
             )
     pooled = {v: {k: float(x) for k, x in totals[v].metrics().items()} for v in VARIANTS}
-    extra: dict[str, float] = {}
+    extra: dict[str, Any] = {}
+    by_gsd: list[dict[str, Any]] = []
+    curves: dict[str, PrecisionCoverage] = {}
     if samp_p:
-        p, e, lab = (np.concatenate(a) for a in (samp_p, samp_e, samp_l))
+        p, e, lab, frame = (np.concatenate(a) for a in (samp_p, samp_e, samp_l, samp_k))
+        ceil_s = {key: np.concatenate(samp_c[key]) for key, _ in CEILINGS}
         called_safe = p > 0.5
+        curves["MC-mean P(safe)"] = precision_coverage(p, lab)
+        ceiling: dict[str, dict[str, float]] = {}
+        for key, c in ceil_s.items():
+            curves[f"ceiling {key}"] = precision_coverage(c, lab)
+            ceiling[key] = {
+                "auroc": auroc(c, lab),
+                "accuracy": float(ceil_totals[key].metrics()["accuracy"]),
+                "precision_coverage_area": curves[f"ceiling {key}"].area,
+            }
+        prior = _fraction(lab == 1)
+        curves["constant (safe prior)"] = PrecisionCoverage(
+            np.array([0.0, 1.0]), np.array([prior, prior]), prior, 1.0
+        )
         extra = {
             "ece": expected_calibration_error(p, lab),
             "auroc_entropy_error": error_detection_auroc(e, called_safe, lab),
             "pavpu": pavpu(called_safe, e, lab, threshold),
+            "auroc": auroc(p, lab),
+            "precision_coverage_area": curves["MC-mean P(safe)"].area,
+            "safe_prior": prior,
             "pixels": int(p.size),
+            "ceiling": ceiling,
         }
+        gsd = np.array([r["gsd_m"] for r in rows], float)
+        by_gsd = _by_gsd(gsd, int(gsd_bins), frame, p, lab, ceil_s)
     return Evaluation(
         dataset=str(ds.root),
         mode=mode,
@@ -262,6 +385,8 @@ def evaluate(
         per_image=rows,
         extra=extra,
         examples=picks,
+        by_gsd=by_gsd,
+        curves=curves,
     )
 
 
@@ -270,6 +395,14 @@ def evaluate(
 
 def _pct(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{100 * x:.2f}"
+
+
+def _div0(a: float, b: float) -> float:
+    return a / b if b else math.nan
+
+
+def _num(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x:.3f}"
 
 
 def markdown_table(
@@ -298,6 +431,64 @@ def markdown_table(
             if ref:
                 pc = [f"{ref[unc][m]:.2f} ({ref[unc + '_noshadow'][m]:.2f})" for m in METRICS]
                 lines.append(f"| {name} | {unc} uncertainty | paper | " + " | ".join(pc) + " | |")
+    return "\n".join(lines) + "\n"
+
+
+def skill_markdown(results: dict[str, Evaluation]) -> str:
+    """Markdown of the segmentation skill: AUROC of P(safe), accuracy, area under the
+    precision-coverage curve beside the grid ceilings and a constant score, then per GSD bin.
+
+    Results without sampled pixels (``extra`` empty) are left out.
+    """
+    done = {k: ev for k, ev in results.items() if ev.extra}
+    if not done:
+        return ""
+    lines = [
+        "## Segmentation skill",
+        "",
+        "AUROC of the score for the safe label (ties count 1/2) and the area under its "
+        "precision-coverage curve (every pixel called safe in decreasing score) on the sampled "
+        "pixels; accuracy (score > 0.5) over all labelled pixels. The ceilings are the labels' "
+        "block means on BICNet's 1/8 and 1/4 output grids, upsampled as BICNet upsamples its "
+        "logits.",
+        "",
+        "| experiment | score | AUROC | accuracy % | area under precision-coverage |",
+        "|---|---|---|---|---|",
+    ]
+    for name, ev in done.items():
+        x = ev.extra
+        prior = x["safe_prior"]
+        scores = [("MC-mean P(safe)", x["auroc"], ev.pooled["without"]["accuracy"],
+                   x["precision_coverage_area"])]  # fmt: skip
+        for key, _ in CEILINGS:
+            c = x["ceiling"][key]
+            scores.append(
+                (f"ceiling, {key} grid", c["auroc"], c["accuracy"], c["precision_coverage_area"])
+            )
+        w = ev.pooled["without"]  # the constant's accuracy over all labelled pixels, like P's
+        safe_all = _div0(w["true_safe"] + w["false_unsafe"], w["labelled"])
+        const_acc = max(safe_all, 1.0 - safe_all) if math.isfinite(safe_all) else math.nan
+        scores.append((f"constant (safe prior {_num(prior)})", 0.5, const_acc, prior))
+        for label, a, acc, area in scores:
+            lines.append(f"| {name} | {label} | {_num(a)} | {_pct(acc)} | {_num(area)} |")
+    lines += [
+        "",
+        "Per GSD bin (quantile bins of the frames' GSD, sampled pixels; bins are "
+        "[low, high), the last closed):",
+        "",
+        "| experiment | GSD (m/px) | frames | pixels | safe prior | accuracy % | AUROC | "
+        "ceiling 1/8 AUROC | ceiling 1/8 accuracy % | ceiling 1/4 AUROC | ceiling 1/4 accuracy % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, ev in done.items():
+        for r in ev.by_gsd:
+            lines.append(
+                f"| {name} | {r['gsd_lo']:.4f}-{r['gsd_hi']:.4f} | {r['frames']} | "
+                f"{r['pixels']} | {_num(r['safe_prior'])} | {_pct(r['accuracy'])} | "
+                f"{_num(r['auroc'])} | {_num(r['ceiling_1_8_auroc'])} | "
+                f"{_pct(r['ceiling_1_8_accuracy'])} | {_num(r['ceiling_1_4_auroc'])} | "
+                f"{_pct(r['ceiling_1_4_accuracy'])} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -349,9 +540,12 @@ def write_report(
     name: str,
     notes: str = "",
 ) -> dict[str, Path]:
-    """Write ``<name>.json``, ``<name>.md``, per-image plots and qualitative panels.
+    """Write ``<name>.json``, ``<name>.md``, per-image plots, precision-coverage plots and
+    qualitative panels.
 
-    Returns the paths written, keyed by kind. ``notes`` (Markdown) goes under the table.
+    Returns the paths written, keyed by kind. ``notes`` (Markdown) goes under the bullets
+    that follow the paper's table; the segmentation-skill section (:func:`skill_markdown`)
+    ends the file.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -374,14 +568,26 @@ def write_report(
             paths[f"examples/{key}"] = viz.save_png(
                 out / f"{slug}_examples.jpg", panel
             )  # JPEG: photographic
-        extra = ", ".join(f"{k} {v:.4g}" for k, v in ev.extra.items() if k != "pixels")
+        plots = [f"`{slug}_per_image.png`", f"`{slug}_examples.jpg`"]
+        if ev.curves:
+            paths[f"precision_coverage/{key}"] = precision_coverage_png(
+                ev.curves, out / f"{slug}_precision_coverage.png",
+                title=f"{key}: precision of the pixels called safe",
+            )  # fmt: skip
+            plots.append(f"`{slug}_precision_coverage.png`")
+        extra = ", ".join(
+            f"{k} {v:.4g}" for k, v in ev.extra.items() if isinstance(v, float) and k != "pixels"
+        )
         md.append(
             f"- **{key}**: {len(ev.per_image)} frames of `{ev.dataset}`, {ev.samples} MC "
             f"samples, entropy threshold {ev.threshold:.4f} nats; {extra}. "
-            f"Plots: `{slug}_per_image.png`, `{slug}_examples.jpg`."
+            f"Plots: {', '.join(plots)}."
         )
     if notes:
         md += ["", notes]
+    skill = skill_markdown(results)
+    if skill:
+        md += ["", skill]
     paths["md"] = out / f"{name}.md"
     write_atomic(paths["md"], ("\n".join(md) + "\n").encode())
     return paths

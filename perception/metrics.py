@@ -55,8 +55,10 @@ from numpy.typing import ArrayLike
 __all__ = [
     "IGNORE_LABEL",
     "SafetyCounts",
+    "auroc",
     "error_detection_auroc",
     "expected_calibration_error",
+    "grid_ceiling",
     "pavpu",
     "per_image_counts",
     "per_image_metrics",
@@ -322,6 +324,28 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
     return avg[inverse.ravel()]
 
 
+def auroc(score: ArrayLike, label: ArrayLike) -> float:
+    """AUROC of ``score`` as a score for the *safe* label (higher = more likely safe).
+
+    The Mann-Whitney statistic with average ranks: the fraction of (safe, unsafe) pixel pairs
+    in which the safe pixel scores higher, a tie counting 1/2; so 1 = perfect ranking, 0 =
+    reversed, 0.5 = uninformative (e.g. a constant score). Pixels labelled 255 are ignored;
+    returns NaN when no labelled pixel is safe or none is unsafe.
+    """
+    s = _as_float(score, "score")
+    lab = _as_label(label)
+    _check_shapes(score=s, label=lab)
+    keep = lab != IGNORE_LABEL
+    s = s[keep]
+    safe = lab[keep] == SAFE_LABEL
+    n_pos = int(np.count_nonzero(safe))
+    n_neg = s.size - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    rank_sum = float(_average_ranks(s)[safe].sum())
+    return (rank_sum - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg)
+
+
 def error_detection_auroc(entropy: ArrayLike, pred_safe: ArrayLike, label: ArrayLike) -> float:
     """AUROC of ``entropy`` as a score for detecting misclassified labelled pixels.
 
@@ -415,3 +439,56 @@ def pavpu(
     certain = unc <= threshold
     good = np.count_nonzero(accurate & certain) + np.count_nonzero(~accurate & ~certain)
     return good / accurate.size
+
+
+def grid_ceiling(label: ArrayLike, factor: int) -> np.ndarray:
+    """The P(safe) map of an oracle whose logits live on a grid ``1/factor`` of the image.
+
+    Each ``factor`` x ``factor`` block gets the safe fraction of its labelled pixels (label
+    255 ignored); a block without a labelled pixel gets the safe fraction of the labelled
+    pixels in its 3 x 3 block neighbourhood, or 0.5 if that has none either. The block means
+    are then upsampled to the image size exactly as BICNet upsamples its logits
+    (:func:`perception.bicnet._resize`: bilinear, ``align_corners=True``): ``factor=8``
+    (BICNet's classifier grid) goes 1/8 -> 1/4 -> full, ``factor=4`` (the grid of its
+    upsampled logits) 1/4 -> full.
+
+    This score is one that BICNet's head can realise (node logits affine in the block means
+    give the same ranking and the same ``> 0.5`` call), so it is a reference for what the
+    output grid allows, not a proven upper bound. ``label``: integer (..., H, W) in
+    {0, 1, 255}, H and W multiples of ``factor``. Returns float32 of the same shape.
+    """
+    if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)):
+        raise ValueError(f"factor must be 4 or 8, got {factor!r}")
+    if factor not in (4, 8):
+        raise ValueError(f"factor must be 4 or 8 (BICNet's output grids), got {factor!r}")
+    lab = _as_label(label)
+    if lab.ndim < 2:
+        raise ValueError(f"label must have at least 2 dimensions (..., H, W), got {lab.shape}")
+    f = int(factor)
+    h, w = lab.shape[-2:]
+    if h == 0 or w == 0 or h % f or w % f:
+        raise ValueError(
+            f"label height and width must be positive multiples of factor {f}, got {lab.shape}"
+        )
+    import torch
+    import torch.nn.functional as F
+
+    lead = lab.shape[:-2]
+    lab3 = lab.reshape(-1, h // f, f, w // f, f)
+    n_lab = (lab3 != IGNORE_LABEL).sum(axis=(2, 4), dtype=np.float64)  # (B, h/f, w/f)
+    n_safe = (lab3 == SAFE_LABEL).sum(axis=(2, 4), dtype=np.float64)
+    # 3 x 3 neighbourhood sums for blocks without labels
+    pad = ((0, 0), (1, 1), (1, 1))
+    gh, gw = h // f, w // f
+    lab_p, safe_p = np.pad(n_lab, pad), np.pad(n_safe, pad)
+    nb_lab = sum(lab_p[:, i : i + gh, j : j + gw] for i in range(3) for j in range(3))
+    nb_safe = sum(safe_p[:, i : i + gh, j : j + gw] for i in range(3) for j in range(3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n_lab > 0, n_safe / n_lab, np.where(nb_lab > 0, nb_safe / nb_lab, 0.5))
+    # float64 so that a constant neighbourhood stays exactly constant after the cast to float32
+    x = torch.from_numpy(mean)[:, None]
+    steps = [(h // 4, w // 4), (h, w)] if f == 8 else [(h, w)]
+    with torch.no_grad():
+        for size in steps:
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+    return x[:, 0].numpy().astype(np.float32).reshape(*lead, h, w)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from perception.metrics import (
     SafetyCounts,
+    auroc,
     error_detection_auroc,
     expected_calibration_error,
     pavpu,
@@ -240,6 +241,71 @@ def test_auroc_ignores_unlabelled_and_needs_both_classes() -> None:
     pred = np.array([1, 0, 1], dtype=bool)
     assert error_detection_auroc(np.array([0.0, 1.0, 9.0]), pred, np.array([1, 1, 255])) == 1.0
     assert math.isnan(error_detection_auroc(np.zeros(3), pred, np.array([1, 0, 1])))  # all right
+
+
+def brute_force_auroc(score: np.ndarray, label: np.ndarray) -> float:
+    """Pairwise count over every (safe, unsafe) pair: 1 if the safe pixel scores higher, 1/2
+    if tied; O(n^2) and independent of the rank formula."""
+    pos = [float(s) for s, y in zip(score.ravel(), label.ravel(), strict=True) if y == 1]
+    neg = [float(s) for s, y in zip(score.ravel(), label.ravel(), strict=True) if y == 0]
+    if not pos or not neg:
+        return math.nan
+    wins = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in pos for b in neg)
+    return wins / (len(pos) * len(neg))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.tuples(st.integers(0, 4), st.sampled_from([0, 1, 255])), min_size=0, max_size=60)
+)
+def test_safe_auroc_equals_the_pairwise_count(pixels: list[tuple[int, int]]) -> None:
+    # scores from a 5-value set, so ties between and within the classes are common
+    score = np.array([s / 4 for s, _ in pixels], dtype=np.float32)
+    label = np.array([y for _, y in pixels], dtype=np.uint8)
+    got, want = auroc(score, label), brute_force_auroc(score, label)
+    assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(want, abs=1e-12)
+
+
+def test_safe_auroc_random_arrays_with_ties() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        n = int(rng.integers(2, 300))
+        score = rng.integers(0, 6, size=n).astype(float) * 0.1
+        label = rng.choice(np.array([0, 1, 255], np.uint8), size=n, p=[0.4, 0.4, 0.2])
+        got, want = (
+            auroc(score.reshape(1, -1), label.reshape(1, -1)),
+            brute_force_auroc(score, label),
+        )
+        assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(want, abs=1e-12)
+
+
+def test_safe_auroc_analytic_cases() -> None:
+    label = np.array([[0, 1, 0, 1], [1, 255, 0, 0]], dtype=np.uint8)
+    perfect = label.astype(float) + np.linspace(0, 0.5, 8).reshape(2, 4)
+    perfect[label == 255] = -9.0  # an ignored pixel's score never matters
+    assert auroc(perfect, label) == 1.0
+    assert auroc(-perfect, label) == 0.0
+    assert auroc(np.full(label.shape, 0.3), label) == 0.5
+    # one safe pixel tied with one of three unsafe pixels, above the other two
+    assert auroc(np.array([0.2, 0.5, 0.5, 0.1]), np.array([0, 1, 0, 0])) == pytest.approx(
+        (0.5 + 1 + 1) / 3
+    )
+    # the safe label's AUROC of P is the unsafe label's AUROC of 1 - P
+    rng = np.random.default_rng(0)
+    p, y = rng.random(500), rng.integers(0, 2, 500)
+    assert auroc(p, y) == pytest.approx(auroc(1 - p, 1 - y))
+
+
+def test_safe_auroc_needs_both_classes_and_checks_input() -> None:
+    assert math.isnan(auroc(np.array([0.1, 0.9]), np.array([1, 1])))
+    assert math.isnan(auroc(np.array([0.1, 0.9]), np.array([0, 255])))
+    assert math.isnan(auroc(np.zeros(0), np.zeros(0, np.uint8)))
+    with pytest.raises(ValueError, match="shape mismatch"):
+        auroc(np.zeros(3), np.zeros(2, np.uint8))
+    with pytest.raises(ValueError, match="finite"):
+        auroc(np.array([0.1, np.nan]), np.array([0, 1]))
+    with pytest.raises(ValueError, match="label values"):
+        auroc(np.array([0.1, 0.2]), np.array([0, 2]))
 
 
 # --------------------------------------------------------------------------- ECE

@@ -4,7 +4,8 @@
 
 Prints the median wall time of one AdamW step (forward, cascade loss, backward, update;
 dropout 0.5, train mode) and the images per second, for the loss at the heads' resolution
-("nearest", the shipped checkpoint's recipe) and at the labels' ("full"), in contiguous and
+("nearest", the shipped checkpoint's recipe), at the labels' ("full") and as block soft
+targets at the heads' ("soft": every label pixel, no full-size logits), in contiguous and
 channels_last memory formats; then, with ``--data`` (a ``bennu-hd generate`` dataset), the
 median time to read one frame for training: the whole frame (``Dataset[k]``: image, both
 labels, depth/shadow npz, metadata) against ``Dataset.image_and_label``.
@@ -69,11 +70,12 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--losses", default="nearest,full,soft", help="comma-separated")
     args = ap.parse_args()
     print(f"BICNet training step, batch {args.batch} at {args.size} px, {torch.get_num_threads()} "
           f"torch threads, median of {args.steps}")  # fmt: skip
     base = None
-    for res in ("nearest", "full"):
+    for res in args.losses.split(","):
         for cl in (False, True):
             s = step_seconds(args.size, args.batch, args.steps, res, cl)
             base = base or s

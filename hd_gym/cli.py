@@ -6,6 +6,7 @@ bennu-hd hazard  --site S --seed N --out hazard.png [--npz hazard.npz]
 bennu-hd generate --site S --frames N --seed N --out DIR [--trajectory tag] [--workers K]
 bennu-hd export-astrovision DATASET --out DIR    the AstroVision (COLMAP) layout
 bennu-hd distributions DIR [DIR ...] --out fig.png  GSD, depth, viewing angle, visibility
+bennu-hd realism DIR [DIR ...] --out DIR         rendered vs real OCAMS patches (docs/realism.md)
 bennu-hd train --train DIR [DIR ...] --val DIR --out runs/NAME   BICNet training
 bennu-hd evaluate --checkpoint PATH|default --data DIR --out DIR  the paper's metrics
 bennu-hd experiments --data-root DIR --runs DIR --out docs/results  experiments 1 and 2
@@ -256,8 +257,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                       num_workers=args.num_workers, crop_size=args.crop_size,
                       mc_samples=args.mc_samples, label_mode=args.label_mode,
                       loss_resolution=args.loss_resolution, dropout=args.dropout,
-                      channels_last=args.channels_last)  # fmt: skip
-    best = train(cfg, args.out, resume=args.resume)
+                      channels_last=args.channels_last, head=args.head,
+                      select=args.select)  # fmt: skip
+    best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
 
@@ -367,11 +369,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--crop-size", type=int, default=None, help="random square training crops")
     p.add_argument("--mc-samples", type=int, default=8, help="MC passes for the threshold")
-    p.add_argument("--loss-resolution", choices=("nearest", "full"), default="nearest",
+    p.add_argument("--loss-resolution", choices=("nearest", "full", "soft"), default="nearest",
                    help="labels shrunk to each head (nearest) or logits upsampled to the labels, "
                    "every pixel supervised (full)")  # fmt: skip
     p.add_argument("--dropout", type=float, default=0.5, help="MC-dropout rate of the 7 sites")
     p.add_argument("--channels-last", action="store_true", help="channels_last memory format")
+    p.add_argument(
+        "--head",
+        choices=("official", "hires"),
+        default="official",
+        help="BICNet topology: the paper's (1/8 logits) or the 1/4-resolution head",
+    )
+    p.add_argument(
+        "--select",
+        choices=("miou", "auroc", "loss"),
+        default="miou",
+        help="validation score that picks best.pt",
+    )
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="EPOCHS",
+        help="end this sitting after that many epochs (--resume continues)",
+    )
     p.add_argument(
         "--label-mode",
         choices=hz.MODES,
@@ -382,11 +403,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Later stages of the data flow add their own commands (imported lazily: no torch here).
     from agents.cli import add_parsers as agent_parsers
+    from hd_gym import realism
     from hd_gym.envs import precompute as replay_precompute
     from perception.cli import add_parsers as perception_parsers
 
     perception_parsers(sub)
     replay_precompute.add_parser(sub)
+    realism.add_parser(sub)
     agent_parsers(sub)
     return ap
 

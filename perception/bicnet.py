@@ -47,6 +47,10 @@ __all__ = [
 PSP_BINS: tuple[int, ...] = (6, 3, 2, 1)
 
 
+HEADS = ("official", "hires")
+LOSS_RESOLUTIONS = ("nearest", "full", "soft")
+
+
 def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
     """Bilinear resize (align_corners=True, like Caffe's Interp layer) to ``size``.
 
@@ -206,14 +210,29 @@ class BICNet(nn.Module):
     full-resolution logits (N, num_classes, H, W). Class 1 is "safe" by convention.
     """
 
-    def __init__(self, num_classes: int = 2, in_channels: int = 1, dropout: float = 0.5) -> None:
-        """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites."""
+    def __init__(
+        self,
+        num_classes: int = 2,
+        in_channels: int = 1,
+        dropout: float = 0.5,
+        head: str = "official",
+    ) -> None:
+        """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
+
+        ``head="official"``: the paper's topology (logits on the 1/8 grid, upsampled).
+        ``"hires"``: beyond the paper, the 1/8 features are fused with the 1/4-resolution high
+        branch (after its dropout site) by a learned upsampling, so the logits live on the 1/4
+        grid; the same 7 dropout sites, MC dropout unchanged.
+        """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
             raise ValueError("num_classes and in_channels must be positive")
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
         self.num_classes = num_classes
         self.in_channels = in_channels
         self.dropout_p = dropout
+        self.head = head
         self._mc = False
 
         # medium branch (1/2 input): stem + pool -> 1/8, res2, res3_1 -> 1/16
@@ -244,7 +263,14 @@ class BICNet(nn.Module):
         self.cff_24 = CFF(256, 256, 128, num_classes)
         self.cff_12 = CFF(128, 64, 128, num_classes)
         self.drop_final = MCDropout2d(128, dropout)
-        self.classifier = nn.Conv2d(128, num_classes, 1)
+        if head == "official":
+            self.classifier = nn.Conv2d(128, num_classes, 1)
+        else:
+            # learned x2 upsampling of the 1/8 features, fused with the 1/4 high branch
+            self.hires_low = ConvBN(128, 64, 1, relu=False)
+            self.hires_high = ConvBN(32, 64, 1, relu=False)
+            self.hires_conv = ConvBN(64, 64, 3)
+            self.hires_cls = nn.Conv2d(64, num_classes, 1)
 
         self.dropout_sites: tuple[MCDropout2d, ...] = (
             self.drop_pool,
@@ -311,14 +337,21 @@ class BICNet(nn.Module):
             psp = psp + _resize(F.adaptive_avg_pool2d(x, b), (fh, fw))
         sub4 = self.drop_conv5(self.conv5_4(self.drop_psp(psp)))
         # high branch
-        sub1 = self.drop_high3(self.high3(self.drop_high2(state.high)))  # 1/8
+        high = self.drop_high2(state.high)  # 1/4
+        sub1 = self.drop_high3(self.high3(high))  # 1/8
         # fusion
         f24, aux16 = self.cff_24(sub4, sub2)  # 1/16
         f12, aux8 = self.cff_12(f24, sub1)  # 1/8
-        # Dropout2d after the x2 upsample followed by the 1x1 classifier equals both applied
-        # before the upsample (a per-channel mask and a per-pixel affine map commute with
-        # bilinear resizing, whose weights sum to 1), which is 4x cheaper: do that.
-        out = _resize(self.classifier(self.drop_final(f12)), (h // 4, w // 4))  # 1/4
+        if self.head == "hires":
+            # 1x1 reduction on the 1/8 grid, then upsample (they commute, as below)
+            low = _resize(self.hires_low(self.drop_final(f12)), (h // 4, w // 4))
+            fused = F.relu(low + self.hires_high(high))
+            out = self.hires_cls(self.hires_conv(fused))  # 1/4
+        else:
+            # Dropout2d after the x2 upsample followed by the 1x1 classifier equals both
+            # applied before the upsample (a per-channel mask and a per-pixel affine map
+            # commute with bilinear resizing, whose weights sum to 1), 4x cheaper: do that.
+            out = _resize(self.classifier(self.drop_final(f12)), (h // 4, w // 4))  # 1/4
         if self.training:
             assert aux8 is not None and aux16 is not None
             return out, aux8, aux16
@@ -385,24 +418,33 @@ def cascade_loss(
 ) -> Tensor:
     """Weighted cross entropy over the cascade outputs ``(out_1/4, aux_1/8, aux_1/16)``.
 
-    ``resolution="nearest"`` (the original ICNet recipe): ``labels`` (N, H, W) integer class
-    indices at input resolution are resized by nearest neighbour to each output's size, which
-    keeps one label pixel per output pixel (1/16 of them for the main head). ``"full"``: each
-    output's logits are upsampled bilinearly to the labels' size and every label pixel counts.
-    ``ignore_index`` pixels are excluded (a scale whose pixels are all ignored contributes 0).
+    ``labels`` (N, H, W) are integer class indices at input resolution; ``ignore_index``
+    pixels are excluded (a scale whose pixels are all ignored contributes 0).
+
+    * ``"nearest"`` (the original ICNet recipe): labels resized by nearest neighbour to each
+      output's size, which keeps one label pixel per output pixel (1/16 for the main head).
+    * ``"full"``: each output's logits upsampled to the labels' size as inference does
+      (bilinear, ``align_corners=True``); every label pixel counts.
+    * ``"soft"``: every label pixel counts at the output's own resolution: each output pixel
+      is scored against the class histogram of the labelled pixels of its block (soft
+      targets), weighted by their number. Equal to ``"full"`` for logits constant over each
+      block, and 2 classes only; much cheaper (no full-size logits).
     """
-    if resolution not in ("nearest", "full"):
-        raise ValueError(f"resolution must be 'nearest' or 'full', got {resolution!r}")
+    if resolution not in LOSS_RESOLUTIONS:
+        raise ValueError(
+            f"resolution must be one of {', '.join(LOSS_RESOLUTIONS)}, got {resolution!r}"
+        )
     if len(outputs) != len(weights):
         raise ValueError(f"got {len(outputs)} outputs but {len(weights)} weights")
     if labels.dim() != 3:
         raise ValueError(f"labels must be (N, H, W), got shape {tuple(labels.shape)}")
     total = outputs[0].new_zeros(())
     for out, w in zip(outputs, weights, strict=True):
+        if resolution == "soft":
+            total = total + w * _soft_ce(out, labels, ignore_index)
+            continue
         if resolution == "full":
-            # 2-channel logits: contiguous is the fast layout for this resize and the loss
-            out = F.interpolate(out.contiguous(), size=labels.shape[-2:], mode="bilinear",
-                                align_corners=False)  # fmt: skip
+            out = _resize(out.contiguous(), (labels.shape[-2], labels.shape[-1]))  # as eval
             lab = labels.long()
         else:
             lab = F.interpolate(labels[:, None].float(), size=out.shape[-2:], mode="nearest")
@@ -411,3 +453,22 @@ def cascade_loss(
         ce = F.cross_entropy(out, lab, ignore_index=ignore_index, reduction="sum")
         total = total + w * ce / valid.clamp(min=1)
     return total
+
+
+def _soft_ce(out: Tensor, labels: Tensor, ignore_index: int) -> Tensor:
+    """Mean cross entropy of every labelled pixel against its block's logits (2 classes)."""
+    if out.shape[1] != 2:
+        raise ValueError(f"the soft loss needs 2-class logits, got {out.shape[1]} channels")
+    h, w = out.shape[-2:]
+    fh, fw = labels.shape[-2] // h, labels.shape[-1] // w
+    if fh * h != labels.shape[-2] or fw * w != labels.shape[-1]:
+        raise ValueError(
+            f"labels {tuple(labels.shape[-2:])} are not a multiple of the output {(h, w)}"
+        )
+    valid = (labels != ignore_index).to(out.dtype)[:, None]
+    safe = (labels == 1).to(out.dtype)[:, None]
+    n_valid = F.avg_pool2d(valid, (fh, fw)) * (fh * fw)  # labelled pixels per block
+    n_safe = F.avg_pool2d(safe, (fh, fw)) * (fh * fw)
+    logp = F.log_softmax(out.contiguous().float(), dim=1)
+    ce = -(n_safe * logp[:, 1:2] + (n_valid - n_safe) * logp[:, 0:1]).sum()
+    return ce / n_valid.sum().clamp(min=1)

@@ -1,9 +1,10 @@
-"""``bennu-hd`` subcommands of the perception stage: evaluate, experiments, real-images, ship.
+"""``bennu-hd`` perception subcommands: evaluate, experiments, curves, real-images, ship.
 
 bennu-hd evaluate --checkpoint PATH|default --data DIR [--mode M] --out DIR [--name N]
 bennu-hd experiments --data-root runs/data --runs runs --out docs/results [--epochs N]
 bennu-hd real-images --out docs/real_images.jpg [--checkpoint PATH|default]
 bennu-hd ship-checkpoint RUN/last.pt --provenance "COMMAND"   writes the packaged default
+bennu-hd curves RUN [RUN ...] --out docs/training_curves.png [--names a,b] [--title T]
 """
 
 from __future__ import annotations
@@ -53,8 +54,10 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     from perception.experiments import run_experiments
 
     which = tuple(int(w) for w in args.which.split(","))
+    results = tuple(r for r in args.results.split(",") if r) if args.results else None
     written = run_experiments(args.data_root, args.runs, args.out, epochs=args.epochs,
-                              samples=args.samples, seed=args.seed, which=which)  # fmt: skip
+                              samples=args.samples, seed=args.seed, which=which,
+                              results=results)  # fmt: skip
     for name, paths in written.items():
         print(f"{name}: {paths['md']}")
     return 0
@@ -112,6 +115,24 @@ def cmd_ship(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_curves(args: argparse.Namespace) -> int:
+    """Draw the training curves of runs (directories or log.csv files) and summarise each."""
+    from perception import curves
+
+    names = [n.strip() for n in args.names.split(",")] if args.names else None
+    names = names or curves.run_names(args.runs)
+    if len(names) != len(args.runs) or len(set(names)) != len(names):
+        raise ValueError(f"need {len(args.runs)} distinct legend names, one a run: got {names}")
+    runs = dict(zip(names, args.runs, strict=True))
+    logs = {name: curves.read_log(run) for name, run in runs.items()}  # clear errors before drawing
+    title = {"title": args.title} if args.title else {}  # else the module's default title
+    out = curves.training_curves_png(runs, args.out, **title)
+    for name, log in logs.items():
+        print(curves.format_summary(name, curves.summarize(log)))
+    print(f"wrote {out}")
+    return 0
+
+
 def add_parsers(sub: Any) -> None:
     """Add the perception subcommands to the ``bennu-hd`` subparsers ``sub``."""
     from hd_gym.hazard import MODES
@@ -136,8 +157,11 @@ def add_parsers(sub: Any) -> None:
         "--epochs",
         type=int,
         default=None,
-        help="epochs of every run (default: NKO 15, KOS and NKO-roughness 8)",
+        help="epochs of every run (default: each run's own, perception.experiments.RUNS)",
     )
+    p.add_argument("--results", default=None,
+                   help="comma-separated rows to compute, e.g. sandpiper/slope_roughness,tag/nko "
+                   "(default: every row of the chosen experiments)")  # fmt: skip
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--which", default="1,2", help="experiments to run: 1, 2 or 1,2")
@@ -156,3 +180,10 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--provenance", required=True, help="the command that trained it")
     p.add_argument("--out", default=None, help="default: perception/weights/bicnet_default.pt")
     p.set_defaults(func=cmd_ship)
+
+    p = sub.add_parser("curves", help="training curves of runs as one PNG/JPEG figure")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run directories or log.csv files")
+    p.add_argument("--out", required=True, help="figure path, .png or .jpg")
+    p.add_argument("--names", default=None, help="comma-separated legend names, one a run")
+    p.add_argument("--title", default=None, help="figure title")
+    p.set_defaults(func=cmd_curves)

@@ -14,7 +14,9 @@ Torch's global RNG state of the caller is restored afterwards.
 
 After the last epoch, the paper's uncertainty threshold is computed for each checkpoint: the
 mean predictive entropy of MC-dropout predictions (``mc_samples`` passes) over at most
-``threshold_images`` training images, stored as ``entropy_threshold``.
+``threshold_images`` training images, stored as ``entropy_threshold``; and the temperature of
+the MC-mean P(safe) fitted on the validation datasets (:func:`validation_temperature`), stored
+as ``temperature``.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from tqdm import tqdm
 from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
-from perception.bicnet import BICNet, cascade_loss
+from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, SafetyCounts
 
@@ -56,6 +58,8 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "bennu-hd-bicnet-1"
 OPTIMIZERS = ("adamw", "sgd")
+# Validation scores that can pick best.pt (higher is better; val_loss is negated).
+SELECT_METRICS = ("miou", "auroc", "loss")
 DEVICES = ("auto", "cpu", "cuda")
 LOG_COLUMNS = (
     "epoch",
@@ -65,6 +69,7 @@ LOG_COLUMNS = (
     "val_precision",
     "val_sensitivity",
     "val_accuracy",
+    "val_auroc",
     "lr",
     "seconds",
     "images_per_s",
@@ -95,7 +100,10 @@ class TrainConfig:
     ``loss_resolution``: ``"nearest"`` (labels shrunk to each head, the recipe of the shipped
     checkpoint) or ``"full"`` (logits upsampled to the labels: every label pixel counts;
     :func:`perception.bicnet.cascade_loss`). ``channels_last`` trains in that memory format
-    (faster convolutions on CPU; ``bench/bench_train.py``).
+    (faster convolutions on CPU; ``bench/bench_train.py``). ``head``: the BICNet topology
+    (``"official"`` or the higher-resolution ``"hires"``; :class:`perception.bicnet.BICNet`).
+    ``select``: the validation score that picks ``best.pt`` (``"miou"`` of argmax, ``"auroc"``
+    of P(safe), or ``"loss"``, the validation cross entropy).
     """
 
     train_dirs: tuple[str, ...]
@@ -120,11 +128,19 @@ class TrainConfig:
     label_mode: str | None = None
     loss_resolution: str = "nearest"
     channels_last: bool = False
+    head: str = "official"
+    select: str = "miou"
 
     def __post_init__(self) -> None:
-        if self.loss_resolution not in ("nearest", "full"):
-            raise ValueError(f"loss_resolution must be 'nearest' or 'full', got "
-                             f"{self.loss_resolution!r}")  # fmt: skip
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
+        if self.select not in SELECT_METRICS:
+            raise ValueError(
+                f"unknown select {self.select!r}; choose one of {', '.join(SELECT_METRICS)}"
+            )
+        if self.loss_resolution not in LOSS_RESOLUTIONS:
+            raise ValueError(f"loss_resolution must be one of {', '.join(LOSS_RESOLUTIONS)}, "
+                             f"got {self.loss_resolution!r}")  # fmt: skip
         object.__setattr__(self, "train_dirs", _paths(self.train_dirs))
         object.__setattr__(self, "val_dirs", _paths(self.val_dirs))
         if not self.train_dirs:
@@ -181,6 +197,9 @@ class TrainConfig:
         if extra:
             raise ValueError(f"unknown TrainConfig field(s): {', '.join(extra)}")
         return cls(**d)
+
+
+_DEFAULTS = {f.name: f.default for f in fields(TrainConfig)}
 
 
 # --------------------------------------------------------------------------- seeding
@@ -318,6 +337,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         "num_classes": model.num_classes,
         "in_channels": model.in_channels,
         "dropout": model.dropout_p,
+        "head": model.head,
     }
 
 
@@ -454,6 +474,8 @@ def _validate(
     model.eval()
     counts = SafetyCounts()
     loss_sum, n_pix = 0.0, 0
+    bins = 2048
+    hist_pos, hist_neg = np.zeros(bins), np.zeros(bins)
     for ds in val_ds:
         loader = DataLoader(ds.as_torch(mode=mode), batch_size=batch, num_workers=workers)
         for img, lab in loader:
@@ -464,7 +486,12 @@ def _validate(
             loss_sum += float(ce)
             n_pix += valid
             pred = (logits.argmax(1) == 1).cpu().numpy()
-            counts = counts + SafetyCounts.from_arrays(pred, lab.cpu().numpy().astype(np.uint8))
+            lab_np = lab.cpu().numpy().astype(np.uint8)
+            counts = counts + SafetyCounts.from_arrays(pred, lab_np)
+            p_safe = torch.softmax(logits.float(), 1)[:, 1].cpu().numpy()
+            idx = np.minimum((p_safe * bins).astype(np.int64), bins - 1)
+            hist_pos += np.bincount(idx[lab_np == 1], minlength=bins)
+            hist_neg += np.bincount(idx[lab_np == 0], minlength=bins)
     m = counts.metrics()
     return {
         "val_loss": loss_sum / n_pix if n_pix else math.nan,
@@ -472,6 +499,7 @@ def _validate(
         "val_precision": float(m["precision"]),
         "val_sensitivity": float(m["sensitivity"]),
         "val_accuracy": float(m["accuracy"]),
+        "val_auroc": _auroc_from_histograms(hist_pos, hist_neg),
     }
 
 
@@ -497,6 +525,21 @@ def entropy_threshold(
     return total / n
 
 
+def _score(row: dict[str, float], select: str) -> float:
+    """The validation score that picks best.pt (higher is better; -inf when undefined)."""
+    value = -row["val_loss"] if select == "loss" else row[f"val_{select}"]
+    return value if math.isfinite(value) else -math.inf
+
+
+def _auroc_from_histograms(pos: np.ndarray, neg: np.ndarray) -> float:
+    """AUROC from score histograms of the positives and negatives (ties within a bin: 1/2)."""
+    n_pos, n_neg = float(pos.sum()), float(neg.sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    below = np.concatenate([[0.0], np.cumsum(neg)[:-1]])
+    return float((pos * (below + 0.5 * neg)).sum() / (n_pos * n_neg))
+
+
 def _fmt(v: float | int) -> str:
     if isinstance(v, int):
         return str(v)
@@ -508,7 +551,7 @@ def _write_log(out: Path, history: list[dict[str, float]]) -> None:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(LOG_COLUMNS)
     for row in history:
-        w.writerow([_fmt(row[c]) for c in LOG_COLUMNS])
+        w.writerow([_fmt(row.get(c, math.nan)) for c in LOG_COLUMNS])
     write_atomic(out / "log.csv", buf.getvalue().encode())
 
 
@@ -527,6 +570,8 @@ def _check_resume(cfg: TrainConfig, ckpt: dict[str, Any], hashes: dict[str, str]
     for key, value in new.items():
         if key in RESUMABLE_CHANGES:
             continue
+        if key not in old and value == _DEFAULTS.get(key, object()):
+            continue  # a field added after the checkpoint was written, at its default
         before = old.get(key)
         if key in ("train_dirs", "val_dirs"):
             same = [str(Path(v).resolve()) for v in before or []] == [
@@ -605,7 +650,7 @@ def _train(
     batch = min(cfg.batch_size, n_train)
     steps = n_train // batch
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
-    model = BICNet(num_classes=2, in_channels=1, dropout=cfg.dropout).to(dev)
+    model = BICNet(num_classes=2, in_channels=1, dropout=cfg.dropout, head=cfg.head).to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     optimizer = _optimizer(cfg, model)
@@ -686,7 +731,7 @@ def _train(
             row["seconds"] = time.perf_counter() - t0
             row["images_per_s"] = seen / train_time if train_time > 0 else math.nan
             history.append(row)
-            score = row["val_miou"] if math.isfinite(row["val_miou"]) else -math.inf
+            score = _score(row, cfg.select)
             if best_epoch == 0 or score > best_score:
                 best_epoch, best_score = epoch + 1, score
                 _save(best_path, payload(epoch + 1, None))
@@ -707,8 +752,40 @@ def _train(
             writer.close()
     final = int(history[-1]["epoch"]) if history else 0
     if final >= cfg.epochs:
-        _finish(cfg, model, train_ds, last_path, best_path)
+        _finish(cfg, model, train_ds, last_path, best_path, val_ds)
     return best_path
+
+
+def validation_temperature(
+    model: BICNet,
+    datasets: Sequence[Dataset],
+    *,
+    samples: int,
+    seed: int,
+    mode: str | None = None,
+    pixels_per_frame: int = 4096,
+) -> float:
+    """Temperature of the MC-mean P(safe) fitted on the validation datasets
+    (:func:`perception.calibration.fit_temperature`; a seeded subsample of each frame's
+    labelled pixels). Fitted on validation, it may be applied on any test set."""
+    from perception.calibration import fit_temperature
+
+    dev = next(model.parameters()).device
+    rng = np.random.default_rng(_seed(seed, 0, _STREAM_THRESHOLD + 1))
+    probs, labels = [], []
+    for j, ds in enumerate(datasets):
+        for k in range(len(ds)):
+            img, lab = ds.image_and_label(k, mode)
+            res = mc_predict(model, img, samples=samples, seed=_seed(seed, 1000 * j + k, 98),
+                             device=dev)  # fmt: skip
+            idx = np.flatnonzero(lab.ravel() != IGNORE_LABEL)
+            if idx.size:
+                take = rng.choice(idx, size=min(pixels_per_frame, idx.size), replace=False)
+                probs.append(np.asarray(res.prob_safe).ravel()[take])
+                labels.append(lab.ravel()[take])
+    if not probs:
+        return math.nan
+    return fit_temperature(np.concatenate(probs), np.concatenate(labels))
 
 
 def _finish(
@@ -717,19 +794,31 @@ def _finish(
     train_ds: list[Dataset],
     last_path: Path,
     best_path: Path,
+    val_ds: list[Dataset] | None = None,
 ) -> None:
-    """Store the entropy threshold in last.pt and best.pt (computed with each one's weights)."""
+    """Store the entropy threshold (training images) and the validation temperature in
+    last.pt and best.pt (computed with each one's weights)."""
+    kwargs = dict(samples=cfg.mc_samples, max_images=cfg.threshold_images, seed=cfg.seed)
     last = torch.load(last_path, map_location="cpu", weights_only=True)
     best = torch.load(best_path, map_location="cpu", weights_only=True)
-    kwargs = dict(samples=cfg.mc_samples, max_images=cfg.threshold_images, seed=cfg.seed)
-    if last.get("entropy_threshold") is None:
-        model.load_state_dict(last["model"])
-        last["entropy_threshold"] = entropy_threshold(model, train_ds, **kwargs)
-        _save(last_path, last)
-    if best.get("entropy_threshold") is None:
-        if best["epoch"] == last["epoch"]:
-            best["entropy_threshold"] = last["entropy_threshold"]
-        else:
-            model.load_state_dict(best["model"])
-            best["entropy_threshold"] = entropy_threshold(model, train_ds, **kwargs)
-        _save(best_path, best)
+    for ckpt, path in ((last, last_path), (best, best_path)):
+        changed = False
+        same = ckpt is best and best["epoch"] == last["epoch"]
+        if ckpt.get("entropy_threshold") is None:
+            if same:
+                ckpt["entropy_threshold"] = last["entropy_threshold"]
+            else:
+                model.load_state_dict(ckpt["model"])
+                ckpt["entropy_threshold"] = entropy_threshold(model, train_ds, **kwargs)
+            changed = True
+        if val_ds and ckpt.get("temperature") is None:
+            if same and last.get("temperature") is not None:
+                ckpt["temperature"] = last["temperature"]
+            else:
+                model.load_state_dict(ckpt["model"])
+                ckpt["temperature"] = validation_temperature(
+                    model, val_ds, samples=cfg.mc_samples, seed=cfg.seed, mode=cfg.label_mode
+                )
+            changed = True
+        if changed:
+            _save(path, ckpt)

@@ -64,7 +64,9 @@ def test_two_epoch_run_writes_log_checkpoints_and_threshold(straight: Path) -> N
         _, meta = load_checkpoint(straight / name)
         assert meta["format"] == "bennu-hd-bicnet-1"
         assert 0.0 < meta["entropy_threshold"] <= math.log(2.0) + 1e-6
-        assert meta["arch"] == {"num_classes": 2, "in_channels": 1, "dropout": 0.5}
+        assert meta["arch"] == {"num_classes": 2, "in_channels": 1, "dropout": 0.5,
+                                "head": "official"}  # fmt: skip
+        assert 0.05 <= meta["temperature"] <= 20.0  # fitted on the validation dataset
         assert meta["config"]["seed"] == 7 and len(meta["manifests"]) == 2
         assert all(len(h) == 64 for h in meta["manifests"].values())
 
@@ -107,6 +109,14 @@ def test_changed_config_on_resume_names_the_field(data, straight: Path, tmp_path
         train(_config(data, lr=5e-4), run, resume=True, progress=False)
     with pytest.raises(ValueError, match="already holds a run"):
         train(_config(data), run, progress=False)
+    # a checkpoint written before a config field existed resumes when the field is at its
+    # default, and is refused when it is not
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    del ckpt["config"]["head"]
+    torch.save(ckpt, run / "last.pt")
+    train(_config(data), run, resume=True, progress=False)  # finished: nothing to do
+    with pytest.raises(ValueError, match="head="):
+        train(_config(data, head="hires"), run, resume=True, progress=False)
     with pytest.raises(ValueError, match="does not exist"):
         train(_config(data), tmp_path / "none", resume=True, progress=False)
 

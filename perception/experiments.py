@@ -5,11 +5,13 @@ tested on Sandpiper, once with slope-and-roughness labels and once with a model 
 tested on roughness-only labels. Experiment 2 (TAG): the NKO model and a model trained on
 Kingfisher, Osprey and Sandpiper (KOS) are tested on the TAG descent sequence over
 Nightingale. :func:`run_experiments` trains whatever run is missing (resuming interrupted
-ones), evaluates the final (last-epoch) checkpoints -- no model selection on a test set -- and
-writes ``experiment1.*`` and ``experiment2.*`` with the paper's figures beside ours.
+ones), evaluates each run's ``best.pt`` -- chosen by validation AUROC on held-out terrain seeds
+of the run's own training sites (``<site>_val``), never on a test set -- and writes
+``experiment1.*`` and ``experiment2.*`` with the paper's figures beside ours.
 
 The datasets are those of ``scripts/experiments.sh`` (``bennu-hd generate``): one directory per
-survey site under ``data_root`` and the TAG sequence in ``data_root/tag``.
+survey site under ``data_root`` (seed 0), a validation set per training site in
+``data_root/<site>_val`` (seed 1, other terrain) and the TAG sequence in ``data_root/tag``.
 """
 
 from __future__ import annotations
@@ -31,29 +33,47 @@ from perception.train import (
 __all__ = ["RUNS", "RunSpec", "run_experiments", "trained_checkpoint"]
 
 
+# The training regime of every run (TrainConfig fields), chosen on validation: every label
+# pixel supervised, channels_last, best.pt by validation AUROC; docs/training.md.
+REGIME: dict[str, object] = {
+    "loss_resolution": "full",
+    "channels_last": True,
+    "select": "auroc",
+    "dropout": 0.1,
+}
+NKO = ("nightingale", "kingfisher", "osprey")
+
+
 @dataclass(frozen=True)
 class RunSpec:
-    """One training run of the experiments: training sites, validation site, label mode."""
+    """One training run: training sites, validation datasets, label mode and length.
+
+    ``val_sets`` name dataset directories under the data root; by default the held-out seeds
+    of the training sites, ``<site>_val``.
+    """
 
     name: str
     train_sites: tuple[str, ...]
-    val_site: str
+    val_sets: tuple[str, ...] = ()
     label_mode: str | None = None  # None: the datasets' own mode (slope & roughness)
-    epochs: int = 15
+    epochs: int = 90
+
+    def __post_init__(self) -> None:
+        if not self.val_sets:
+            object.__setattr__(self, "val_sets", tuple(f"{s}_val" for s in self.train_sites))
 
 
-# NKO is the shipped default (15 epochs); the two comparison runs train 8 epochs to fit a
-# 2-core CPU budget (NKO's validation mIoU moved by under 0.02 between epochs 8 and 15).
 RUNS: dict[str, RunSpec] = {
-    "nko": RunSpec("nko", ("nightingale", "kingfisher", "osprey"), "sandpiper", epochs=15),
-    "nko_roughness": RunSpec(
-        "nko_roughness",
-        ("nightingale", "kingfisher", "osprey"),
-        "sandpiper",
-        "roughness_only",
-        epochs=8,
-    ),
-    "kos": RunSpec("kos", ("kingfisher", "osprey", "sandpiper"), "nightingale", epochs=8),
+    "nko": RunSpec("nko", NKO),
+    "nko_roughness": RunSpec("nko_roughness", NKO, label_mode="roughness_only"),
+    "kos": RunSpec("kos", ("kingfisher", "osprey", "sandpiper")),
+}
+# which run each result needs
+RESULTS: dict[str, str] = {
+    "sandpiper/slope_roughness": "nko",
+    "sandpiper/roughness_only": "nko_roughness",
+    "tag/nko": "nko",
+    "tag/kos": "kos",
 }
 
 
@@ -66,32 +86,34 @@ def trained_checkpoint(
     seed: int = 0,
     progress: bool = True,
 ) -> Path:
-    """``runs_root/<name>/last.pt``, training (or resuming) the run when it is not finished.
+    """``runs_root/<name>/best.pt``, training (or resuming) the run when it is not finished.
 
     ``epochs`` overrides the run's own number of epochs. When the run has not been trained
-    here but the shipped default checkpoint is this very run -- same sites, label mode, epochs
-    and seed, and the sha256 of every training and validation manifest equal to the ones it
-    recorded (the datasets are deterministic in their seed) -- the shipped file is used.
+    here but the shipped default checkpoint is this very run -- same sites, validation sets,
+    label mode, epochs and seed, and the sha256 of every training and validation manifest
+    equal to the ones it recorded (the datasets are deterministic in their seed) -- the shipped
+    file is used.
     """
     epochs = spec.epochs if epochs is None else epochs
     root = Path(data_root)
     out = Path(runs_root) / spec.name
-    last = out / "last.pt"
+    last, best = out / "last.pt", out / "best.pt"
     if last.is_file():
         meta = checkpoint_meta(last)
         if meta.get("entropy_threshold") is not None and meta.get("epoch", 0) >= epochs:
-            return last
+            return best
     elif _is_shipped_run(spec, root, epochs, seed):
         return DEFAULT_CHECKPOINT
     cfg = TrainConfig(
         train_dirs=tuple(str(root / s) for s in spec.train_sites),
-        val_dirs=(str(root / spec.val_site),),
+        val_dirs=tuple(str(root / v) for v in spec.val_sets),
         epochs=epochs,
         seed=seed,
         label_mode=spec.label_mode,
+        **REGIME,  # type: ignore[arg-type]
     )
     train(cfg, out, resume=last.is_file(), progress=progress)
-    return last
+    return best
 
 
 def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
@@ -100,10 +122,11 @@ def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
         return False
     meta = checkpoint_meta(DEFAULT_CHECKPOINT)
     cfg = meta.get("config", {})
-    want = [*spec.train_sites, spec.val_site]
+    want = [*spec.train_sites, *spec.val_sets]
     have = [Path(d).name for d in [*cfg.get("train_dirs", []), *cfg.get("val_dirs", [])]]
     if (
         have != want
+        or any(cfg.get(k) != v for k, v in REGIME.items())
         or cfg.get("label_mode") != spec.label_mode
         or cfg.get("epochs") != epochs
         or cfg.get("seed") != seed
@@ -141,54 +164,62 @@ def run_experiments(
     samples: int = 8,
     seed: int = 0,
     which: tuple[int, ...] = (1, 2),
+    results: tuple[str, ...] | None = None,
     progress: bool = True,
 ) -> dict[str, dict[str, Path]]:
-    """Train what is missing, evaluate, and write both experiments' reports into ``out_dir``."""
+    """Train what is missing, evaluate, and write the experiments' reports into ``out_dir``.
+
+    ``results`` restricts the rows to some keys of :data:`RESULTS` (and so the runs trained:
+    e.g. ``("sandpiper/slope_roughness", "tag/nko")`` needs only NKO); default all rows of the
+    experiments in ``which``.
+    """
     root = Path(data_root)
-    names = ["nko", *(["nko_roughness"] if 1 in which else []), *(["kos"] if 2 in which else [])]
+    keys = [k for k in RESULTS if (1 in which and k.startswith("sandpiper/"))
+            or (2 in which and k.startswith("tag/"))]  # fmt: skip
+    if results is not None:
+        unknown = sorted(set(results) - set(RESULTS))
+        if unknown:
+            raise ValueError(f"unknown result(s) {', '.join(unknown)}; choose from "
+                             f"{', '.join(RESULTS)}")  # fmt: skip
+        keys = [k for k in keys if k in results]
+    names = list(dict.fromkeys(RESULTS[k] for k in keys))
     for name in names:
-        if not (root / RUNS[name].val_site).is_dir():
-            raise ValueError(
-                f"{root / RUNS[name].val_site} is missing: generate the datasets first "
-                "(scripts/experiments.sh)"
-            )
+        for d in (*RUNS[name].train_sites, *RUNS[name].val_sets):
+            if not (root / d).is_dir():
+                raise ValueError(
+                    f"{root / d} is missing: generate the datasets first (scripts/experiments.sh)"
+                )
     tag = root / "tag"
-    if 2 in which and not tag.is_dir():  # before any training, not after it
+    if any(k.startswith("tag/") for k in keys) and not tag.is_dir():  # before any training
         raise ValueError(f"{tag} is missing: generate the TAG sequence first")
     paths = {n: trained_checkpoint(RUNS[n], root, runs_root, epochs=epochs, seed=seed,
                                    progress=progress) for n in names}  # fmt: skip
     ckpts = {n: load_checkpoint(p) for n, p in paths.items()}  # each model built once
+    data = {
+        "sandpiper/slope_roughness": (root / "sandpiper", "slope_roughness"),
+        "sandpiper/roughness_only": (root / "sandpiper", "roughness_only"),
+        "tag/nko": (tag, "slope_roughness"),
+        "tag/kos": (tag, "slope_roughness"),
+    }
+    res = {k: _eval(ckpts[RESULTS[k]], data[k][0], data[k][1], samples, seed, progress)
+           for k in keys}  # fmt: skip
     written: dict[str, dict[str, Path]] = {}
-    if 1 in which:
-        res = {
-            "sandpiper/slope_roughness": _eval(
-                ckpts["nko"], root / "sandpiper", "slope_roughness", samples, seed, progress
-            ),
-            "sandpiper/roughness_only": _eval(
-                ckpts["nko_roughness"],
-                root / "sandpiper",
-                "roughness_only",
-                samples,
-                seed,
-                progress,
-            ),
-        }
+    chosen = "best.pt by validation AUROC on held-out seeds of the training sites"
+    one = {k: v for k, v in res.items() if k.startswith("sandpiper/")}
+    if one:
         written["experiment1"] = write_report(
-            res,
+            one,
             out_dir,
             name="experiment1",
-            notes="Models: NKO (slope & roughness labels) and NKO trained on roughness-only "
-            "labels, last epoch; test: the Sandpiper survey set.",
+            notes=f"Models: NKO (slope & roughness labels) and NKO trained on roughness-only "
+            f"labels, {chosen}; test: the Sandpiper survey set.",
         )
-    if 2 in which:
-        res = {
-            "tag/nko": _eval(ckpts["nko"], tag, "slope_roughness", samples, seed, progress),
-            "tag/kos": _eval(ckpts["kos"], tag, "slope_roughness", samples, seed, progress),
-        }
+    two = {k: v for k, v in res.items() if k.startswith("tag/")}
+    if two:
         written["experiment2"] = write_report(
-            res,
+            two,
             out_dir,
             name="experiment2",
-            notes="Models: NKO and KOS, last epoch; test: the TAG descent over Nightingale.",
+            notes=f"Models: NKO and KOS, {chosen}; test: the TAG descent over Nightingale.",
         )
     return written

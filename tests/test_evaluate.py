@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from scipy.stats import mannwhitneyu
 
 from hd_gym.cli import main
 from hd_gym.dataset import Dataset, generate_dataset
 from perception import DEFAULT_CHECKPOINT, export_checkpoint, load_default, mc_predict, screen
 from perception.bicnet import BICNet
-from perception.evaluate import PAPER, evaluate, markdown_table, write_report
-from perception.metrics import SafetyCounts
+from perception.evaluate import PAPER, _gsd_bins, evaluate, markdown_table, write_report
+from perception.metrics import SafetyCounts, grid_ceiling
 from perception.train import TrainConfig, load_checkpoint, train
 
 SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
@@ -72,6 +73,106 @@ def test_evaluation_is_seeded(data: Path, model: BICNet) -> None:
     c = evaluate(model, data, threshold=0.5, samples=2, seed=2, progress=False)
     assert a.pooled == b.pooled
     assert a.extra["ece"] != c.extra["ece"]
+    # via JSON, where NaN equals NaN
+    assert json.dumps([a.extra, a.by_gsd]) == json.dumps([b.extra, b.by_gsd])
+    assert json.dumps([a.extra, a.by_gsd]) != json.dumps([c.extra, c.by_gsd])
+
+
+def mw_auroc(score: np.ndarray, label: np.ndarray) -> float:
+    """AUROC for the safe label from scipy's Mann-Whitney U (ties count 1/2)."""
+    keep = label != 255
+    s, y = score[keep].astype(np.float64), label[keep]
+    pos, neg = s[y == 1], s[y == 0]
+    if not pos.size or not neg.size:
+        return math.nan
+    return float(mannwhitneyu(pos, neg).statistic) / (pos.size * neg.size)
+
+
+def area_bracket(score: np.ndarray, label: np.ndarray) -> tuple[float, float]:
+    """The area under precision-coverage (mean over k of the safe fraction of the k top-scored
+    pixels) with ties broken worst (unsafe first) and best (safe first)."""
+    safe = (label == 1).astype(np.float64)
+    out = []
+    for tie in (safe, -safe):
+        order = np.lexsort((tie, -score.astype(np.float64)))
+        prec = np.cumsum(safe[order]) / np.arange(1, safe.size + 1)
+        out.append(float(prec.mean()))
+    return out[0], out[1]
+
+
+def same(a: float, b: float) -> bool:
+    return (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, abs=1e-9)
+
+
+def test_segmentation_skill_against_independent_computations(data: Path, model: BICNet) -> None:
+    ds = Dataset(data)
+    size = sum(f.label.size for f in ds)  # a budget that samples every labelled pixel
+    ev = evaluate(model, data, threshold=0.6, samples=2, seed=5, progress=False,
+                  max_pixels_extra=size)  # fmt: skip
+    per = []
+    for k, f in enumerate(ds):
+        prob = mc_predict(model, f.image, samples=2, seed=5 + k).prob_safe
+        keep = f.label != 255
+        ceil = {key: grid_ceiling(f.label, g)[keep] for key, g in (("1/8", 8), ("1/4", 4))}
+        per.append((f.metadata["gsd_m"], prob[keep], f.label[keep], ceil))
+        assert same(ev.per_image[k]["auroc"], mw_auroc(prob, f.label)), k
+    p = np.concatenate([x[1] for x in per])
+    y = np.concatenate([x[2] for x in per])
+    assert ev.extra["pixels"] == p.size
+    assert 0 < (y == 1).sum() < y.size  # both classes, so nothing below is NaN
+    assert same(ev.extra["auroc"], mw_auroc(p, y))
+    assert same(ev.extra["safe_prior"], float(np.mean(y == 1)))
+    lo, hi = area_bracket(p, y)
+    assert lo - 1e-9 <= ev.extra["precision_coverage_area"] <= hi + 1e-9
+    assert set(ev.extra["ceiling"]) == {"1/8", "1/4"}
+    for key, c in ev.extra["ceiling"].items():
+        score = np.concatenate([x[3][key] for x in per])
+        assert same(c["auroc"], mw_auroc(score, y)), key
+        assert same(c["accuracy"], float(np.mean((score > 0.5) == (y == 1)))), key
+        lo, hi = area_bracket(score, y)
+        assert lo - 1e-9 <= c["precision_coverage_area"] <= hi + 1e-9, key
+    # the finer grid can follow the labels better
+    assert ev.extra["ceiling"]["1/4"]["auroc"] > ev.extra["ceiling"]["1/8"]["auroc"]
+    # GSD bins: contiguous, covering every frame, each scored on its own frames' pixels
+    rows = ev.by_gsd
+    gsd = np.array([x[0] for x in per])
+    assert 1 <= len(rows) <= 4
+    assert rows[0]["gsd_lo"] == gsd.min() and rows[-1]["gsd_hi"] == gsd.max()
+    assert all(a["gsd_hi"] == b["gsd_lo"] for a, b in zip(rows, rows[1:], strict=False))
+    assert sum(r["frames"] for r in rows) == len(ds)
+    assert sum(r["pixels"] for r in rows) == p.size
+    for i, r in enumerate(rows):
+        last = i == len(rows) - 1
+        members = [
+            x for x in per if r["gsd_lo"] <= x[0] < r["gsd_hi"] or (last and x[0] == r["gsd_hi"])
+        ]
+        assert r["frames"] == len(members)
+        pb = np.concatenate([x[1] for x in members])
+        yb = np.concatenate([x[2] for x in members])
+        assert r["pixels"] == yb.size
+        assert same(r["safe_prior"], float(np.mean(yb == 1)))
+        assert same(r["accuracy"], float(np.mean((pb > 0.5) == (yb == 1))))
+        assert same(r["auroc"], mw_auroc(pb, yb))
+        for key, g in (("1/8", 8), ("1/4", 4)):
+            cb = np.concatenate([x[3][key] for x in members])
+            assert same(r[f"ceiling_1_{g}_auroc"], mw_auroc(cb, yb))
+            assert same(r[f"ceiling_1_{g}_accuracy"], float(np.mean((cb > 0.5) == (yb == 1))))
+
+
+def test_gsd_bins_are_quantiles_of_the_frames() -> None:
+    gsd = np.array([0.3, 0.1, math.nan, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8])
+    edges, idx = _gsd_bins(gsd, 4)
+    # inverted-CDF quantiles 0, 1/4, 1/2, 3/4, 1 of the eight finite values
+    np.testing.assert_array_equal(edges, [0.1, 0.2, 0.4, 0.6, 0.8])
+    np.testing.assert_array_equal(idx, [1, 0, -1, 1, 2, 2, 3, 3, 3])
+    edges, idx = _gsd_bins(np.array([0.2, 0.2, 0.2]), 4)
+    np.testing.assert_array_equal(edges, [0.2, 0.2])
+    np.testing.assert_array_equal(idx, [0, 0, 0])
+    edges, idx = _gsd_bins(np.array([0.5, 0.1]), 4)  # few frames: fewer bins, none empty
+    np.testing.assert_array_equal(edges, [0.1, 0.5])
+    np.testing.assert_array_equal(idx, [0, 0])
+    edges, idx = _gsd_bins(np.array([math.nan]), 4)
+    assert edges.size == 0 and idx.tolist() == [-1]
 
 
 def test_other_label_mode_and_report_files(data: Path, model: BICNet, tmp_path: Path) -> None:
@@ -85,10 +186,22 @@ def test_other_label_mode_and_report_files(data: Path, model: BICNet, tmp_path: 
     paths = write_report({"sandpiper/slope_roughness": sr}, tmp_path, name="exp")
     payload = json.loads(paths["json"].read_text())
     assert payload["paper"]["sandpiper/slope_roughness"]["with"]["precision"] == 76.98
+    res = payload["results"]["sandpiper/slope_roughness"]
+    assert res["by_gsd"] == json.loads(json.dumps(sr.by_gsd)) and res["by_gsd"]
+    assert res["extra"]["ceiling"]["1/8"]["auroc"] == sr.extra["ceiling"]["1/8"]["auroc"]
+    assert {"auroc", "precision_coverage_area", "safe_prior"} <= set(res["extra"])
+    assert "auroc" in res["per_image"][0]
     md = paths["md"].read_text()
     assert "76.98 (77.67)" in md and "bennu-hd" in md
-    for key in ("per_image/sandpiper/slope_roughness", "examples/sandpiper/slope_roughness"):
+    assert "## Segmentation skill" in md
+    assert f"| MC-mean P(safe) | {sr.extra['auroc']:.3f} |" in md
+    assert f"| ceiling, 1/4 grid | {sr.extra['ceiling']['1/4']['auroc']:.3f} |" in md
+    assert f"{sr.by_gsd[0]['gsd_lo']:.4f}-{sr.by_gsd[0]['gsd_hi']:.4f}" in md
+    assert "sandpiper_slope_roughness_precision_coverage.png" in md
+    for key in ("per_image/sandpiper/slope_roughness", "examples/sandpiper/slope_roughness",
+                "precision_coverage/sandpiper/slope_roughness"):  # fmt: skip
         assert paths[key].stat().st_size > 1000
+    assert paths["precision_coverage/sandpiper/slope_roughness"].stat().st_size < 100_000
 
 
 def test_markdown_table_puts_shadow_ignored_figures_in_parentheses(
@@ -179,12 +292,13 @@ def test_experiments_reuse_the_shipped_run_only_on_identical_data(
     shipped = export_checkpoint(tmp_path / "run" / "last.pt", tmp_path / "ship.pt",
                                 provenance="test")  # fmt: skip
     monkeypatch.setattr(ex, "DEFAULT_CHECKPOINT", shipped)
-    spec = ex.RunSpec("s", ("sandpiper",), "sandpiper", epochs=1)
+    monkeypatch.setattr(ex, "REGIME", {})
+    spec = ex.RunSpec("s", ("sandpiper",), ("sandpiper",), epochs=1)
     runs = tmp_path / "runs"
     assert ex.trained_checkpoint(spec, data.parent, runs, progress=False) == shipped
     assert not (runs / "s").exists()  # nothing trained
     # another label mode, another epoch count or an edited manifest: not the same run
-    assert not ex._is_shipped_run(ex.RunSpec("s", ("sandpiper",), "sandpiper", "roughness_only",
+    assert not ex._is_shipped_run(ex.RunSpec("s", ("sandpiper",), ("sandpiper",), "roughness_only",
                                              epochs=1), data.parent, 1, 0)  # fmt: skip
     assert not ex._is_shipped_run(spec, data.parent, 2, 0)
     copy = tmp_path / "copy" / "sandpiper"

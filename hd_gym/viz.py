@@ -118,11 +118,11 @@ def grid(panels: list[np.ndarray], cols: int, *, gap: int = 4) -> np.ndarray:
 
 def save_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
     """Write an RGB (or grey) image atomically (temp file + rename): PNG, or JPEG (quality
-    85) when ``path`` ends in ``.jpg`` / ``.jpeg`` (for large photographic figures)."""
+    70, so that figures stay under ~500 KB) when ``path`` ends in ``.jpg`` / ``.jpeg``."""
     path = Path(path)
     img = rgb[..., ::-1] if rgb.ndim == 3 else rgb
     jpeg = path.suffix.lower() in (".jpg", ".jpeg")
-    params = [cv2.IMWRITE_JPEG_QUALITY, 85] if jpeg else []
+    params = [cv2.IMWRITE_JPEG_QUALITY, 70] if jpeg else []
     ok, buf = cv2.imencode(".jpg" if jpeg else ".png", np.ascontiguousarray(img), params)
     if not ok:
         raise ValueError(f"could not encode an image of shape {rgb.shape} as "

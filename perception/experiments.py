@@ -211,8 +211,11 @@ def run_experiments(
             one,
             out_dir,
             name="experiment1",
-            notes=f"Models: NKO (slope & roughness labels) and NKO trained on roughness-only "
-            f"labels, {chosen}; test: the Sandpiper survey set.",
+            notes=(
+                "Models: NKO (slope & roughness labels)"
+                + (" and NKO trained on roughness-only labels" if len(one) > 1 else "")
+                + f", {chosen}; test: the Sandpiper survey set."
+            ),
         )
     two = {k: v for k, v in res.items() if k.startswith("tag/")}
     if two:
@@ -220,6 +223,7 @@ def run_experiments(
             two,
             out_dir,
             name="experiment2",
-            notes=f"Models: NKO and KOS, {chosen}; test: the TAG descent over Nightingale.",
+            notes=f"Models: {' and '.join(k.split('/')[1].upper() for k in two)}, {chosen}; "
+            "test: the TAG descent over Nightingale (scene 0 of the Nightingale survey set).",
         )
     return written

@@ -1,0 +1,54 @@
+"""The shipped BICNet has skill on frames it never saw; a randomly initialised one does not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hd_gym.dataset import Dataset, generate_dataset
+from perception.bicnet import BICNet
+from perception.default import load_default
+from perception.metrics import auroc
+
+# Fresh terrain seeds (no training or validation dataset uses seed 41), 256 px as in training.
+SITES = ("sandpiper", "nightingale")
+# On these 6 frames: the shipped checkpoint 0.777, the previous one (1,350 iterations) 0.711,
+# eight random initialisations 0.46-0.50 (docs/training.md).
+SKILL_AUROC = 0.74
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
+    root = tmp_path_factory.mktemp("skill")
+    out = []
+    for site in SITES:
+        d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, progress=False)
+        ds = Dataset(d)
+        out += [ds.image_and_label(k) for k in range(len(ds))]
+    return out
+
+
+def _auroc(model: BICNet, frames: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    model.eval()
+    scores, labels = [], []
+    with torch.no_grad():
+        for img, lab in frames:
+            x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None]
+            p = torch.softmax(model(x), 1)[0, 1].numpy()
+            scores.append(p.ravel())
+            labels.append(lab.ravel())
+    return auroc(np.concatenate(scores), np.concatenate(labels))
+
+
+def test_shipped_checkpoint_ranks_safe_pixels_above_unsafe(frames) -> None:
+    model, meta = load_default()
+    got = _auroc(model, frames)
+    assert got >= SKILL_AUROC, (got, meta.get("provenance"))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_random_bicnet_fails_the_same_bar(frames, seed: int) -> None:
+    torch.manual_seed(seed)
+    got = _auroc(BICNet(dropout=0.1), frames)
+    assert got < SKILL_AUROC, got

@@ -38,10 +38,10 @@ __all__ = [
 
 AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
                "expected-safety", "lcb", "oracle")  # fmt: skip
-#: parameters of the risk-aware selectors, chosen on the validation split
-#: (scripts/tune_selectors.py, docs/results/selector_tuning.md)
-EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.005, "sigma_scale": 2.0}
-LCB_KW: dict[str, float] = {**EXPECTED_SAFETY_KW, "lower_bound": 0.5}
+#: parameters of the risk-aware selectors, chosen on the validation split with the shipped
+#: checkpoint (scripts/tune_selectors.py, docs/results/selector_tuning.md)
+EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0}
+LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.5, "lower_bound": 1.0}
 MODEL_PREFIXES = ("ppo", "maskable-ppo")
 
 

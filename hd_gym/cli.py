@@ -370,8 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop-size", type=int, default=None, help="random square training crops")
     p.add_argument("--mc-samples", type=int, default=8, help="MC passes for the threshold")
     p.add_argument("--loss-resolution", choices=("nearest", "full", "soft"), default="nearest",
-                   help="labels shrunk to each head (nearest) or logits upsampled to the labels, "
-                   "every pixel supervised (full)")  # fmt: skip
+                   help="labels shrunk to each head (nearest), logits upsampled to the labels "
+                   "(full) or block label histograms at each head (soft); full and soft "
+                   "supervise every label pixel")  # fmt: skip
     p.add_argument("--dropout", type=float, default=0.5, help="MC-dropout rate of the 7 sites")
     p.add_argument("--channels-last", action="store_true", help="channels_last memory format")
     p.add_argument(

@@ -33,7 +33,7 @@ __all__ = [
     "training_curves_png",
 ]
 
-# The columns perception.train writes (kept here so this module never imports torch).
+# The columns of log.csv, written by perception.train (defined here: reading logs needs no torch).
 LOG_COLUMNS = (
     "epoch",
     "train_loss",

@@ -43,6 +43,7 @@ from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss
+from perception.curves import LOG_COLUMNS
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, SafetyCounts
 
@@ -61,19 +62,6 @@ OPTIMIZERS = ("adamw", "sgd")
 # Validation scores that can pick best.pt (higher is better; val_loss is negated).
 SELECT_METRICS = ("miou", "auroc", "loss")
 DEVICES = ("auto", "cpu", "cuda")
-LOG_COLUMNS = (
-    "epoch",
-    "train_loss",
-    "val_loss",
-    "val_miou",
-    "val_precision",
-    "val_sensitivity",
-    "val_accuracy",
-    "val_auroc",
-    "lr",
-    "seconds",
-    "images_per_s",
-)
 # Config fields that may change when resuming (they do not change the result on one device).
 RESUMABLE_CHANGES = frozenset({"epochs", "device", "num_workers"})
 _STREAM_INIT, _STREAM_SHUFFLE, _STREAM_AUGMENT, _STREAM_DROPOUT, _STREAM_THRESHOLD = range(5)
@@ -794,31 +782,28 @@ def _finish(
     train_ds: list[Dataset],
     last_path: Path,
     best_path: Path,
-    val_ds: list[Dataset] | None = None,
+    val_ds: list[Dataset],
 ) -> None:
     """Store the entropy threshold (training images) and the validation temperature in
-    last.pt and best.pt (computed with each one's weights)."""
-    kwargs = dict(samples=cfg.mc_samples, max_images=cfg.threshold_images, seed=cfg.seed)
+    last.pt and best.pt (computed with each one's weights; best.pt copies last.pt's when they
+    are the same epoch)."""
     last = torch.load(last_path, map_location="cpu", weights_only=True)
     best = torch.load(best_path, map_location="cpu", weights_only=True)
     for ckpt, path in ((last, last_path), (best, best_path)):
-        changed = False
-        same = ckpt is best and best["epoch"] == last["epoch"]
-        if ckpt.get("entropy_threshold") is None:
-            if same:
-                ckpt["entropy_threshold"] = last["entropy_threshold"]
-            else:
-                model.load_state_dict(ckpt["model"])
-                ckpt["entropy_threshold"] = entropy_threshold(model, train_ds, **kwargs)
-            changed = True
-        if val_ds and ckpt.get("temperature") is None:
-            if same and last.get("temperature") is not None:
-                ckpt["temperature"] = last["temperature"]
-            else:
-                model.load_state_dict(ckpt["model"])
+        todo = [k for k in ("entropy_threshold", "temperature") if ckpt.get(k) is None]
+        if not todo:
+            continue
+        if ckpt is best and best["epoch"] == last["epoch"]:
+            ckpt.update({k: last[k] for k in todo})
+        else:
+            model.load_state_dict(ckpt["model"])
+            if "entropy_threshold" in todo:
+                ckpt["entropy_threshold"] = entropy_threshold(
+                    model, train_ds, samples=cfg.mc_samples, max_images=cfg.threshold_images,
+                    seed=cfg.seed,
+                )  # fmt: skip
+            if "temperature" in todo:
                 ckpt["temperature"] = validation_temperature(
                     model, val_ds, samples=cfg.mc_samples, seed=cfg.seed, mode=cfg.label_mode
                 )
-            changed = True
-        if changed:
-            _save(path, ckpt)
+        _save(path, ckpt)

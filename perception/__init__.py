@@ -22,6 +22,7 @@ _EXPORTS: dict[str, str] = {
     "MCResult": "perception.mc",
     "mc_predict": "perception.mc",
     "mc_predict_plain": "perception.mc",
+    "mc_predict_tiled": "perception.mc",
     "screen": "perception.mc",
 }
 

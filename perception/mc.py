@@ -22,7 +22,15 @@ from torch import Tensor
 
 from perception.bicnet import BICNet, fold_batchnorm, mc_dropout
 
-__all__ = ["MCResult", "mc_predict", "mc_predict_plain", "screen"]
+__all__ = [
+    "MCResult",
+    "mc_predict",
+    "mc_predict_plain",
+    "mc_predict_tiled",
+    "screen",
+    "tile_origins",
+    "tile_weight",
+]
 
 LN2 = math.log(2.0)
 SAFE_CLASS = 1
@@ -272,6 +280,105 @@ def mc_predict_plain(
             assert isinstance(out, Tensor)
             parts.append(out)
         return _summarise(torch.cat(parts), samples, n, single)
+
+
+def tile_origins(size: int, window: int, stride: int, centre: bool = False) -> list[int]:
+    """Origins of ``window``-wide tiles every ``stride`` pixels that cover ``[0, size)``.
+
+    From 0 or, with ``centre``, placed so that one tile is centred on the image (``(size -
+    window) // 2`` is an origin); the tiles at the two ends are flush with the edges (and
+    replace a tile less than half a stride from them), so every pixel lies in a tile.
+    """
+    if window > size:
+        raise ValueError(f"tile window {window} is larger than the image side {size}")
+    if stride < 1 or stride > window:
+        raise ValueError(f"tile stride must lie in 1..window={window}, got {stride}")
+    last = size - window
+    start = (last // 2) % stride if centre else 0
+    origins = list(range(start, last + 1, stride))
+    origins = sorted({0, last, *origins})
+    # the flush end tiles replace a tile within half a stride of them where coverage allows
+    keep = last // 2 if centre else -1
+    if len(origins) > 2 and origins[1] != keep and origins[1] < stride / 2 \
+            and origins[2] <= window:  # fmt: skip
+        del origins[1]
+    if len(origins) > 2 and origins[-2] != keep and last - origins[-2] < stride / 2 \
+            and last - origins[-3] <= window:  # fmt: skip
+        del origins[-2]
+    return origins
+
+
+def tile_weight(window: int, stride: int) -> np.ndarray:
+    """(window,) float64 blending weight of one tile axis: a tent of half-width ``stride``.
+
+    ``w(u) = clip(1 - |u + 1/2 - window/2| / stride, 0, 1)``, floored at 1e-6 so a pixel seen
+    only by a tile's edge still gets that tile. With ``stride = window / 2`` a tile centre
+    pixel has weight 1 there and 0 in its neighbours: it takes that tile's value alone.
+    """
+    u = np.arange(window, dtype=np.float64) + 0.5 - window / 2
+    return np.maximum(np.clip(1.0 - np.abs(u) / stride, 0.0, 1.0), 1e-6)
+
+
+def mc_predict_tiled(
+    model: BICNet,
+    image: np.ndarray,
+    window: int,
+    samples: int = 8,
+    seed: int | None = None,
+    *,
+    stride: int | None = None,
+    centre: bool = True,
+    device: str | torch.device | None = None,
+) -> MCResult:
+    """MC dropout over a large image as ``window`` x ``window`` tiles, blended.
+
+    BICNet's pyramid pooling makes a pixel's output depend on the extent of the image it is
+    seen in; a view of side ``window`` sees a different context from a wide image that holds
+    it. This predicts the wide (H, W) or (H, W, C) ``image`` the way views of side ``window``
+    see it: :func:`mc_predict` on tiles at :func:`tile_origins` (``stride``, default
+    ``window // 2``; with ``centre`` one tile is the centred view), their MC ensembles pooled
+    per pixel with the separable :func:`tile_weight` tents: ``prob_safe`` and the mean
+    per-pass entropy are weighted means, ``entropy`` is the entropy of the pooled mean and
+    ``mutual_info`` their difference (the BALD score of the pooled ensemble). Tile ``k`` draws
+    its masks from ``(seed, k)``; when one tile covers the image this is :func:`mc_predict`
+    of it with ``seed``.
+    """
+    img = np.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"mc_predict_tiled takes one (H, W) or (H, W, C) image, got {img.shape}")
+    h, w = img.shape[:2]
+    stride = window // 2 if stride is None else int(stride)
+    ys, xs = tile_origins(h, window, stride, centre), tile_origins(w, window, stride, centre)
+    wt = tile_weight(window, stride)
+    w2 = wt[:, None] * wt[None, :]
+    acc_w = np.zeros((h, w))
+    acc_p = np.zeros((h, w))
+    acc_e = np.zeros((h, w))  # weighted mean per-pass entropy
+    tiles = [(y, x) for y in ys for x in xs]
+    if len(tiles) == 1:
+        return mc_predict(model, img, samples=samples, seed=seed, device=device)
+    for k, (y, x) in enumerate(tiles):
+        s = (
+            None
+            if seed is None
+            else int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0])
+        )
+        r = mc_predict(model, img[y : y + window, x : x + window], samples=samples, seed=s,
+                       device=device)  # fmt: skip
+        sl = (slice(y, y + window), slice(x, x + window))
+        acc_w[sl] += w2
+        acc_p[sl] += w2 * r.prob_safe
+        acc_e[sl] += w2 * (r.entropy.astype(np.float64) - r.mutual_info)
+    p = acc_p / acc_w
+    exp_h = acc_e / acc_w
+    pc = np.clip(p, 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ent = -(
+            np.where(pc > 0, pc * np.log(pc), 0.0) + np.where(pc < 1, (1 - pc) * np.log1p(-pc), 0.0)
+        )
+    mi = np.minimum(np.clip(ent - exp_h, 0.0, None), ent)
+    return MCResult(prob_safe=p.astype(np.float32), entropy=ent.astype(np.float32),
+                    mutual_info=mi.astype(np.float32), samples=samples)  # fmt: skip
 
 
 def screen(

@@ -163,7 +163,7 @@ def test_store_layout_and_manifest(recorded: tuple[Path, dict]) -> None:
 
     store, full = recorded
     m = json.loads((store / "manifest.json").read_text())
-    assert m["format"] == "bennu-hd-replay-3" and m["complete"] and m["scene_count"] == 2
+    assert m["format"] == "bennu-hd-replay-4" and m["complete"] and m["scene_count"] == 2
     c = m["config"]
     assert (c["image_size"], c["obs_size"], c["grid_size"]) == (64, 32, 8)
     assert c["descent_steps"] == 2 and c["mc_samples"] == 2 and len(c["gsd_schedule"]) == 2
@@ -178,7 +178,7 @@ def test_store_layout_and_manifest(recorded: tuple[Path, dict]) -> None:
     for name in full:
         meta = _meta(store, name)
         arrays = _arrays(store, name)
-        assert meta["format"] == "bennu-hd-replay-3"
+        assert meta["format"] == "bennu-hd-replay-4"
         assert meta["lattice"] == {"stride": STRIDE, "offset": OFF}
         h, w = meta["dem"]["shape"]
         cc = meta["coarse_cells"]
@@ -436,7 +436,7 @@ def test_missing_store_and_manifest_and_format(tmp_path: Path, store: Path) -> N
         with pytest.raises(ValueError, match=f"format '{fmt}'") as err:
             ReplaySource(bad, config=tiny())
         msg = str(err.value)
-        assert "bennu-hd-replay-3" in msg and f"bennu-hd precompute {bad}" in msg
+        assert "bennu-hd-replay-4" in msg and f"bennu-hd precompute {bad}" in msg
         assert ("older" in msg) == fmt.startswith("bennu-hd-replay")
         with pytest.raises(ValueError, match="holds format"):  # precompute will not mix them
             pc.precompute(bad, sites=[SITE], scenes_per_site=2, seed=3, config=tiny(),
@@ -715,18 +715,16 @@ def _report(rows: list[dict]) -> None:
 def _perception_agrees(rows: list[dict], bound) -> None:
     """P(safe) of the replay crop against the live view, after the geometry has been asserted.
 
-    A known defect, not a tolerance to widen: the lean store runs BICNet once on each level's
-    wide render and crops it, the live env runs it on the view itself. BICNet's pyramid
-    pooling makes P depend on the image's extent; the retrained checkpoint (docs/training.md)
-    uses that context, so its replay P differs from live by a mean 0.11-0.22 at the defaults
-    (the previous checkpoint stayed within 0.1). Until the store runs BICNet on view-sized
-    windows this is reported as an expected failure with the measured figures.
+    The store runs BICNet on view-sized tiles of each level's wide render (format 4); run once
+    over the wide render (format 3) the retrained checkpoint's pyramid pooling gave a mean
+    |dP| of 0.11-0.22 even at nadir. What remains at nadir is the live env's own spread: two
+    live renders of the same pose with other noise and MC seeds differ by ~0.08, a view
+    shifted by 4 px by ~0.09. Off nadir the replay crop also sees the terrain from another
+    direction than the live camera pointed at it.
     """
-    over = [a for a in rows if a["prob_abs_diff"] > bound(a)]
-    if over:
-        worst = max(a["prob_abs_diff"] for a in over)
-        pytest.xfail(f"replay P(safe) differs from live in {len(over)} of {len(rows)} views "
-                     f"(worst mean |dP| {worst:.3f}): BICNet runs on the wide render")  # fmt: skip
+    over = [(a["level"], a["centre"], round(a["prob_abs_diff"], 3), round(bound(a), 3))
+            for a in rows if a["prob_abs_diff"] > bound(a)]  # fmt: skip
+    assert not over, f"replay P(safe) differs from live beyond the bound in {over}"
 
 
 def test_replay_agrees_with_live_views(store: Path) -> None:
@@ -787,4 +785,5 @@ def test_replay_agrees_with_live_views_default_config(tmp_path: Path) -> None:
             assert a["centre_error_gsd"] <= 0.75 * f
         if max(abs(v) for v in a["centre"]) <= 1.0:
             assert abs(a["altitude_rel_diff"]) <= 0.02
-    _perception_agrees(at_aim + recentred, lambda a: 0.1)
+    _perception_agrees(at_aim + recentred,
+                       lambda a: 0.1 if a["off_nadir_deg"] < 3.0 else 0.2)  # fmt: skip

@@ -4,7 +4,12 @@ For every scene (site, terrain seed, sun) and every descent level ``k`` one wide
 view* is rendered from the altitude of that level (GSD ``gsd_schedule[k]`` at the DEM centre,
 the focal length in pixels of the env's camera at ``image_size``), wide enough that every view
 centre the env can reach at that level (start jitter + divert budget) plus half a view fits in
-it, and clipped to the DEM. BICNet MC dropout runs once over the whole level view. Then only
+it, and clipped to the DEM. BICNet MC dropout sees the level view as the env's views see it:
+in view-sized tiles (``image_size``, every ``image_size / 2`` px, one tile the centred view),
+blended (:func:`perception.mc.mc_predict_tiled`). Its pyramid pooling makes a pixel's output
+depend on the extent of the image around it, so one pass over the whole level view would give
+maps that no view of the env gives (mean ``|dP|`` 0.10-0.25 against a view's own pass, 0.06-0.09
+tiled; a view shifted by 4 px differs from itself by ~0.09). Then only
 what an env step reads is kept, on the *lattice* of one pixel in ``f x f``
 (``f = image_size / obs_size``, offset ``o = (image_size // 2) mod f``): the replay source cuts
 every view at a crop origin that is a multiple of ``f``, so the observation is a slice of the
@@ -85,8 +90,9 @@ __all__ = [
     "scene_name",
 ]
 
-FORMAT = "bennu-hd-replay-3"
-OLD_FORMATS = ("bennu-hd-replay-1", "bennu-hd-replay-2")
+FORMAT = "bennu-hd-replay-4"
+# format 3 ran BICNet once over each whole level view, whose context differs from a view's
+OLD_FORMATS = ("bennu-hd-replay-1", "bennu-hd-replay-2", "bennu-hd-replay-3")
 ARRAYS_FILE = "arrays.npz"
 LEVEL_ARRAYS = ("obs", "points", "prob_safe", "entropy", "mutual_info", "label", "counts",
                 "depth_sum")  # fmt: skip
@@ -451,16 +457,17 @@ def _resources(cfg: ReplayConfig) -> tuple[Any, Any]:
     return _WORKER["renderer"], _WORKER["model"]
 
 
-def _perceive(model: Any, image: np.ndarray, samples: int, seed: int) -> Any:
-    """BICNet MC dropout on PERCEPTION_THREADS torch threads (the caller's count restored)."""
+def _perceive(model: Any, image: np.ndarray, samples: int, seed: int, window: int) -> Any:
+    """BICNet MC dropout in view-sized tiles on PERCEPTION_THREADS torch threads (the caller's
+    count restored)."""
     import torch
 
-    from perception import mc_predict
+    from perception.mc import mc_predict_tiled
 
     threads = torch.get_num_threads()
     torch.set_num_threads(PERCEPTION_THREADS)
     try:
-        return mc_predict(model, image, samples=samples, seed=seed, device="cpu")
+        return mc_predict_tiled(model, image, window, samples=samples, seed=seed, device="cpu")
     finally:
         torch.set_num_threads(threads)
 
@@ -498,7 +505,7 @@ def scene_bytes(cfg: ReplayConfig, draw: SceneDraw) -> tuple[str, bytes, bytes]:
         pose = place_camera(cam_m, np.array([0.0, 0.0, z0]), gsd_m=float(gsd))
         frame = renderer.render(scene, cam_m, pose, sun, seed=draw.level_seeds[k],
                                 modes=(cfg.hazard_mode,))  # fmt: skip
-        mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k])
+        mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k], cfg.image_size)
         arrays = lattice_arrays(cfg, frame.image, mc.prob_safe, mc.entropy, mc.mutual_info,
                                 frame.label(cfg.hazard_mode), frame.points, frame.depth,
                                 frame.shadow)  # fmt: skip

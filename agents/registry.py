@@ -4,7 +4,8 @@ Names: ``random``, ``nadir``, ``greedy`` (no uncertainty screening), ``greedy-un
 ``greedy-mean`` (mean footprint filter, screened), ``expected-safety`` (P(safe) blurred by
 the touchdown dispersion), ``lcb`` (the same on a lower confidence bound of P(safe)),
 ``oracle``, ``ppo:PATH`` and
-``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model). Every agent has
+``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model; ``maskable-ppo:default``
+is the shipped policy, :func:`default_policy_path`). Every agent has
 ``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
 and ``bind(env)``.
 """
@@ -30,6 +31,7 @@ from agents.selectors import (
 __all__ = [
     "AGENT_NAMES",
     "SB3Agent",
+    "default_policy_path",
     "make_agent",
     "make_bennu_env",
     "parse_agent_list",
@@ -43,6 +45,22 @@ AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
 EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0}
 LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.5, "lower_bound": 1.0}
 MODEL_PREFIXES = ("ppo", "maskable-ppo")
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def default_policy_path(algo: str = "maskable-ppo") -> Path:
+    """The shipped policy of ``algo`` (``agents/weights/<algo>_default.zip``; its provenance
+    in the ``.json`` beside it). FileNotFoundError when none is shipped for ``algo``."""
+    p = WEIGHTS_DIR / f"{algo}_default.zip"
+    if not p.is_file():
+        shipped = sorted(q.name for q in WEIGHTS_DIR.glob("*_default.zip"))
+        raise FileNotFoundError(
+            f"no shipped {algo} policy ({p}); shipped: {shipped or 'none'}. Train one with "
+            "`python scripts/policy_curve.py` (docs/agents.md) or pass a path, "
+            f"{algo}:PATH"
+        )
+    return p
+
 
 
 def make_bennu_env(env_id: str = "BennuHD-v0", **kwargs: Any) -> Any:
@@ -138,6 +156,8 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent:
     prefix = prefix.lower()
     agent: Selector | SB3Agent
     if path and prefix in MODEL_PREFIXES:
+        if path.strip().lower() == "default":
+            path = str(default_policy_path(prefix))
         agent = SB3Agent.load(path, masked=prefix == "maskable-ppo", **kw)
     elif key.lower() == "random":
         agent = RandomSelector(**kw)

@@ -6,7 +6,10 @@
 Every candidate flies the same episodes of every validation scene (Osprey); the best
 safe-landing rate of each family (``expected-safety``: the divert weight and the dispersion
 scale; ``lcb``: the same and the number of MC standard deviations) is printed with the whole
-grid and its paired differences against greedy. The chosen values go into
+grid and its paired differences against greedy. The rule follows the uncertainty target's two
+parts: of each family, the candidate with the highest validation safe-landing rate among those
+whose validation perception false-safe rate is below greedy's (the highest overall when none
+is). The chosen values go into
 ``agents.registry.EXPECTED_SAFETY_KW`` / ``LCB_KW`` by hand, with this table as the record.
 """
 
@@ -29,7 +32,7 @@ def main() -> None:
     args = ap.parse_args()
     agents: dict = {"greedy": make_agent("greedy"),
                     "greedy-uncertainty": make_agent("greedy-uncertainty")}  # fmt: skip
-    weights, scales, bounds = (0.0, 0.005, 0.02), (1.0, 1.5, 2.0, 3.0), (0.5, 1.0, 2.0, 4.0)
+    weights, scales, bounds = (0.0, 0.01, 0.02, 0.05, 0.1), (1.0, 1.5, 2.0), (0.5, 1.0, 2.0)
     for w, s in itertools.product(weights, scales):
         agents[f"expected-safety w={w} s={s}"] = ExpectedSafetySelector(w, sigma_scale=s)
     for w, s, k in itertools.product(weights, scales, bounds):
@@ -39,15 +42,21 @@ def main() -> None:
                         env_kwargs={"source": "replay", "replay_dir": str(args.replay_dir)},
                         examples=0)  # fmt: skip
     rows = sorted(res.summary.items(), key=lambda kv: -kv[1]["safe_rate"])
-    best = {fam: next(n for n, _ in rows if n.startswith(fam)) for fam in ("expected", "lcb")}
+    greedy_fs = res.summary["greedy"]["false_safe_rate"]
+    best = {}
+    for fam in ("expected", "lcb"):
+        cands = [n for n, _ in rows if n.startswith(fam)]
+        lower = [n for n in cands if res.summary[n]["false_safe_rate"] < greedy_fs]
+        best[fam] = (lower or cands)[0]
     lines = [
         "# Risk-aware selectors: parameters chosen on the validation split",
         "",
         f"Validation split (Osprey), {len(res.scenes)} scenes x {res.episodes_per_scene} "
         "episodes, the same episodes for every candidate; w = divert weight per metre, s = "
         "dispersion scale (x nav_sigma_m), k = MC standard deviations taken off P(safe). "
-        f"Chosen: **{best['expected']}** and **{best['lcb']}** (the highest validation "
-        "safe-landing rate of each family).",
+        f"Chosen: **{best['expected']}** and **{best['lcb']}** (of each family, the highest "
+        "validation safe-landing rate among the candidates whose validation perception "
+        f"false-safe rate is below greedy's {100 * greedy_fs:.1f} %).",
         "",
         "| candidate | safe landing % | 95% CI | minus greedy (pp) | 95% CI | perception "
         "false-safe % |",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -478,6 +479,29 @@ def test_train_policy_and_load_it_as_an_agent(tmp_path) -> None:
     assert 0 <= int(a) < G * G
     batch = batch_observations([obs, env.reset(seed=1)[0]])
     assert agent.predict(batch)[0].shape == (2,)
+
+
+def test_default_policy_name_resolves_to_the_shipped_file(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("sb3_contrib")
+    import agents.registry as reg
+    from agents.train import train_policy
+
+    monkeypatch.setattr(reg, "WEIGHTS_DIR", tmp_path / "weights")
+    with pytest.raises(FileNotFoundError, match="no shipped maskable-ppo policy"):
+        make_agent("maskable-ppo:default")
+    res = train_policy("maskable-ppo", steps=32, envs=1, out=tmp_path / "run", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=0, checkpoint_freq=0, cnn_size=16,
+                       progress=False, device="cpu")  # fmt: skip
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "weights" / "maskable-ppo_default.zip").write_bytes(
+        Path(res.final_model).read_bytes()
+    )
+    agent = make_agent("maskable-ppo:default")
+    assert agent.masked and agent.name.endswith("maskable-ppo_default.zip")
+    obs, _ = FakeBennuEnv().reset(seed=0)
+    assert 0 <= int(agent.predict(obs, action_masks=np.ones(G * G, bool))[0]) < G * G
+    with pytest.raises(FileNotFoundError, match="no shipped ppo policy"):
+        make_agent("ppo:default")
 
 
 # ------------------------------------------------------------------------------- CLI

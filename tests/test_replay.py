@@ -507,6 +507,18 @@ def test_terrain_alhat_and_checkpoint_changes_are_refused(store: Path, tmp_path:
     ReplaySource(copy, config=tiny()).close()  # the unedited copy is served
 
 
+def test_replay_scenes_serves_only_the_first_scenes_of_each_site(store: Path) -> None:
+    full = ReplaySource(store, config=tiny())
+    assert full.scene_names == ["sandpiper-0000", "sandpiper-0001"]
+    one = ReplaySource(store, config=tiny(replay_scenes=1))
+    assert one.scene_names == ["sandpiper-0000"]
+    rng = np.random.default_rng(0)
+    assert {one.new_scene(rng).meta["replay_scene"] for _ in range(10)} == {"sandpiper-0000"}
+    assert ReplaySource(store, config=tiny(replay_scenes=5)).scene_names == full.scene_names
+    with pytest.raises(ValueError, match="replay_scenes"):
+        tiny(replay_scenes=0)
+
+
 def test_unreadable_scene_is_skipped_with_a_warning(store: Path, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(store, copy)

@@ -38,6 +38,7 @@ GSD_FIRST_M, GSD_LAST_M = 0.10, 0.05
 DEFAULT_CONFIG: dict[str, Any] = {
     "source": "render",
     "replay_dir": None,
+    "replay_scenes": None,
     "sites": SITES,
     "hazard_mode": "slope_roughness",
     "image_size": 256,
@@ -83,6 +84,9 @@ CONFIG_DOC: dict[str, str] = {
     "source": "'render' (live: terrain, render and BICNet every view) or 'replay' "
     "(precomputed per-level views in replay_dir)",
     "replay_dir": "directory of precomputed views; required when source='replay'",
+    "replay_scenes": "None = every stored scene of the sites; N = only scenes 0..N-1 of each "
+    "site (a smaller training set from the same store, e.g. for a curve against the number "
+    "of training scenes)",
     "sites": "tuple of site names drawn uniformly per episode (subset of the four TAG sites)",
     "hazard_mode": "ALHAT mode of the ground truth: 'slope_roughness' or 'roughness_only'",
     "image_size": "full-resolution image side S in pixels (multiple of 32, 64..1024)",
@@ -269,4 +273,6 @@ def make_config(overrides: Mapping[str, Any] | None = None, **kwargs: Any) -> di
         if not isinstance(rd, (str, os.PathLike)):
             raise _bad("replay_dir", rd, "None or a directory path")
         cfg["replay_dir"] = os.fspath(rd)
+    if cfg["replay_scenes"] is not None:
+        _int(cfg, "replay_scenes", 1, 10**7)
     return cfg

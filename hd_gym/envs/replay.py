@@ -176,8 +176,9 @@ class ReplaySource:
         self._layout: dict[str, tuple[dict, dict[str, tuple[int, tuple, np.dtype]]]] = {}
         self._bytes: dict[str, int] = {}
         self._rows: list[dict] = []
+        limit = _get_replay_scenes(config)
         for row in rows:
-            if row["site"] not in sites:
+            if row["site"] not in sites or (limit is not None and int(row["index"]) >= limit):
                 continue
             reason = self._check_scene(row)
             if reason is None:
@@ -518,6 +519,15 @@ class ReplaySource:
         state["_scene"] = None  # memory maps are re-opened in the new process
         state["_cache"] = OrderedDict()
         return state
+
+
+def _get_replay_scenes(config: Any) -> int | None:
+    """The env config's ``replay_scenes`` (None: every stored scene)."""
+    if config is None:
+        return None
+    v = config.get("replay_scenes") if isinstance(config, dict) else getattr(
+        config, "replay_scenes", None)  # fmt: skip
+    return None if v is None else int(v)
 
 
 def _sites_of(config: Any) -> tuple[str, ...]:

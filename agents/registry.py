@@ -62,7 +62,6 @@ def default_policy_path(algo: str = "maskable-ppo") -> Path:
     return p
 
 
-
 def make_bennu_env(env_id: str = "BennuHD-v0", **kwargs: Any) -> Any:
     """``gym.make(env_id, config=kwargs)``.
 

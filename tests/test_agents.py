@@ -639,3 +639,26 @@ def test_oracle_on_an_sb3_vec_env_of_real_envs() -> None:
         obs, _, dones, _ = venv.step(actions)
     assert dones.all()
     venv.close()
+
+
+def test_shipped_policy_loads_and_fits_the_default_env() -> None:
+    """The committed maskable-ppo:default answers on the default env's observation space."""
+    pytest.importorskip("sb3_contrib")
+    import gymnasium as gym
+
+    import hd_gym  # noqa: F401
+
+    agent = make_agent("maskable-ppo:default", device="cpu")
+    env = gym.make("BennuHD-v0")
+    try:
+        assert agent.model.observation_space == env.observation_space
+        assert agent.model.action_space == env.action_space
+        obs = env.observation_space.sample()
+        mask = np.zeros(env.action_space.n, bool)
+        mask[7] = True  # a masked policy must take the only allowed action
+        assert int(agent.predict(obs, action_masks=mask)[0]) == 7
+    finally:
+        env.close()
+    prov = json.loads((Path(agent.name.split(":", 1)[1]).with_suffix(".json")).read_text())
+    assert prov["train_config"]["algo"] == "maskable-ppo"
+    assert "sandpiper" not in prov["train_config"]["env_kwargs"]["sites"]

@@ -312,8 +312,8 @@ def tile_weight(window: int, stride: int) -> np.ndarray:
     """(window,) float64 blending weight of one tile axis: a tent of half-width ``stride``.
 
     ``w(u) = clip(1 - |u + 1/2 - window/2| / stride, 0, 1)``, floored at 1e-6 so a pixel seen
-    only by a tile's edge still gets that tile. With ``stride = window / 2`` a tile centre
-    pixel has weight 1 there and 0 in its neighbours: it takes that tile's value alone.
+    only by a tile's edge still gets that tile. With ``stride = window / 2`` a tile's centre
+    pixels weigh ``1 - 1 / window`` in it and ``1 / window`` in a neighbour one stride away.
     """
     u = np.arange(window, dtype=np.float64) + 0.5 - window / 2
     return np.maximum(np.clip(1.0 - np.abs(u) / stride, 0.0, 1.0), 1e-6)
@@ -346,17 +346,17 @@ def mc_predict_tiled(
     img = np.asarray(image)
     if img.ndim not in (2, 3):
         raise ValueError(f"mc_predict_tiled takes one (H, W) or (H, W, C) image, got {img.shape}")
+    from scipy.special import entr
+
     h, w = img.shape[:2]
     stride = window // 2 if stride is None else int(stride)
-    ys, xs = tile_origins(h, window, stride, centre), tile_origins(w, window, stride, centre)
-    wt = tile_weight(window, stride)
-    w2 = wt[:, None] * wt[None, :]
-    acc_w = np.zeros((h, w))
-    acc_p = np.zeros((h, w))
-    acc_e = np.zeros((h, w))  # weighted mean per-pass entropy
-    tiles = [(y, x) for y in ys for x in xs]
+    tiles = [(y, x) for y in tile_origins(h, window, stride, centre)
+             for x in tile_origins(w, window, stride, centre)]  # fmt: skip
     if len(tiles) == 1:
         return mc_predict(model, img, samples=samples, seed=seed, device=device)
+    wt = tile_weight(window, stride)
+    w2 = wt[:, None] * wt[None, :]
+    acc_w, acc_p, acc_e = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
     for k, (y, x) in enumerate(tiles):
         s = (
             None
@@ -368,15 +368,10 @@ def mc_predict_tiled(
         sl = (slice(y, y + window), slice(x, x + window))
         acc_w[sl] += w2
         acc_p[sl] += w2 * r.prob_safe
-        acc_e[sl] += w2 * (r.entropy.astype(np.float64) - r.mutual_info)
-    p = acc_p / acc_w
-    exp_h = acc_e / acc_w
-    pc = np.clip(p, 0.0, 1.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ent = -(
-            np.where(pc > 0, pc * np.log(pc), 0.0) + np.where(pc < 1, (1 - pc) * np.log1p(-pc), 0.0)
-        )
-    mi = np.minimum(np.clip(ent - exp_h, 0.0, None), ent)
+        acc_e[sl] += w2 * (r.entropy.astype(np.float64) - r.mutual_info)  # per-pass entropy
+    p = np.clip(acc_p / acc_w, 0.0, 1.0)
+    ent = entr(p) + entr(1.0 - p)
+    mi = np.minimum(np.clip(ent - acc_e / acc_w, 0.0, None), ent)
     return MCResult(prob_safe=p.astype(np.float32), entropy=ent.astype(np.float32),
                     mutual_info=mi.astype(np.float32), samples=samples)  # fmt: skip
 

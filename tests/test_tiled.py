@@ -122,5 +122,4 @@ def test_tiled_maps_obey_the_bald_bounds_and_the_seed(model, image):
 
 def test_tiled_rejects_a_batch(model, image):
     with pytest.raises(ValueError, match="one"):
-        mc_predict_tiled(model, np.stack([image, image]).reshape(2, 160, 128, 1)[..., 0][None],
-                         WINDOW)  # fmt: skip
+        mc_predict_tiled(model, np.zeros((2, 1, 160, 128), np.uint8), WINDOW)

@@ -40,6 +40,7 @@ from hd_gym.envs.precompute import (
     LEVEL_ARRAYS,
     OLD_FORMATS,
     ReplayConfig,
+    _get,
     checkpoint_sha256,
 )
 from hd_gym.envs.source import EpisodeScene, View
@@ -176,7 +177,7 @@ class ReplaySource:
         self._layout: dict[str, tuple[dict, dict[str, tuple[int, tuple, np.dtype]]]] = {}
         self._bytes: dict[str, int] = {}
         self._rows: list[dict] = []
-        limit = _get_replay_scenes(config)
+        limit = _get(config, "replay_scenes", None)
         for row in rows:
             if row["site"] not in sites or (limit is not None and int(row["index"]) >= limit):
                 continue
@@ -519,15 +520,6 @@ class ReplaySource:
         state["_scene"] = None  # memory maps are re-opened in the new process
         state["_cache"] = OrderedDict()
         return state
-
-
-def _get_replay_scenes(config: Any) -> int | None:
-    """The env config's ``replay_scenes`` (None: every stored scene)."""
-    if config is None:
-        return None
-    v = config.get("replay_scenes") if isinstance(config, dict) else getattr(
-        config, "replay_scenes", None)  # fmt: skip
-    return None if v is None else int(v)
 
 
 def _sites_of(config: Any) -> tuple[str, ...]:

@@ -460,8 +460,11 @@ def test_config_mismatch_is_refused(store: Path, tmp_path: Path) -> None:
     # precompute on an existing store with other arguments or settings
     copy = tmp_path / "copy"
     shutil.copytree(store, copy)
-    with pytest.raises(ValueError, match="scenes_per_site"):
-        pc.precompute(copy, sites=[SITE], scenes_per_site=3, seed=3, config=tiny(),
+    with pytest.raises(ValueError, match="only grows"):
+        pc.precompute(copy, sites=[SITE], scenes_per_site=1, seed=3, config=tiny(),
+                      progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="seed=3"):  # growing keeps every other argument
+        pc.precompute(copy, sites=[SITE], scenes_per_site=3, seed=4, config=tiny(),
                       progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="mc_samples"):
         pc.precompute(copy, sites=[SITE], scenes_per_site=2, seed=3, config=tiny(mc_samples=3),
@@ -565,6 +568,15 @@ def test_resume_redoes_only_missing_scenes(store: Path, tmp_path: Path) -> None:
     pc.precompute(copy, sites=[SITE], scenes_per_site=2, seed=3, config=tiny(), progress=False)
     assert kept.stat().st_mtime_ns == stamp
     assert _same_tree(copy, store)  # bit-identical, manifest included
+
+
+def test_a_grown_store_equals_one_written_whole(store: Path, tmp_path: Path) -> None:
+    out = tmp_path / "grown"
+    pc.precompute(out, sites=[SITE], scenes_per_site=1, seed=3, config=tiny(), progress=False)
+    first = (out / "scenes/sandpiper-0000" / pc.ARRAYS_FILE).stat().st_mtime_ns
+    pc.precompute(out, sites=[SITE], scenes_per_site=2, seed=3, config=tiny(), progress=False)
+    assert (out / "scenes/sandpiper-0000" / pc.ARRAYS_FILE).stat().st_mtime_ns == first
+    assert _same_tree(out, store)  # scene 0 untouched, scene 1 and the manifest as if whole
 
 
 def test_interrupted_precompute_resumes_bit_identically(

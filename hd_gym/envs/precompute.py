@@ -590,8 +590,17 @@ def _check_existing(out: Path, arguments: dict, config: dict) -> None:
     if old.get("format") != FORMAT:
         raise ValueError(f"{out} holds format {old.get('format')!r}, not {FORMAT!r}: choose "
                          "another directory")  # fmt: skip
+    grown = int(arguments.get("scenes_per_site", 0)) - int(old_args.get("scenes_per_site", 0))
+    if grown < 0:
+        raise ValueError(
+            f"{out} holds {old_args.get('scenes_per_site')} scenes per site; this call asks for "
+            f"{arguments.get('scenes_per_site')}: a store only grows (use the env's "
+            "replay_scenes key to fly fewer of its scenes)"
+        )
     for label, new, prev in (("argument", arguments, old_args), ("setting", config, old_cfg)):
         for key in sorted(set(new) | set(prev)):
+            if label == "argument" and key == "scenes_per_site":
+                continue  # growing: scene i draws from its index alone, so 0..n-1 are unchanged
             # sort_keys: the manifest's dicts (hazard_params) are written with sorted keys
             a, b = (json.dumps(d.get(key, ADDED_SETTINGS.get(key)), sort_keys=True)
                     for d in (new, prev))  # fmt: skip
@@ -621,10 +630,11 @@ def precompute(
     and the seed of a protocol split; ``sites`` and ``seed`` given as well must agree with it.
     ``config`` is the env config (dict or attribute object; missing keys take the env
     defaults, see :class:`ReplayConfig`). Re-running with the same arguments completes a
-    partial store and skips complete scenes; other arguments (or settings) on an existing
-    store raise ValueError. ``workers > 1`` renders whole scenes in spawned processes;
-    ``ray_address`` (``"local"`` for a local Ray, or a cluster address) runs them as Ray tasks.
-    Either way the files are byte-identical to a single process's.
+    partial store and skips complete scenes; a larger ``scenes_per_site`` grows it (its scenes
+    are unchanged, since each draws from its index alone); fewer scenes, or other arguments or
+    settings, on an existing store raise ValueError. ``workers > 1`` renders whole scenes in
+    spawned processes; ``ray_address`` (``"local"`` for a local Ray, or a cluster address)
+    runs them as Ray tasks. Either way the files are byte-identical to a single process's.
     """
     from hd_gym import terrain
     from hd_gym.envs.live import load_model

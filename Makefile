@@ -2,7 +2,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-all demo experiments lint bench clean
+RAY_VENV ?= .venv-ray
+RAY_STAMP := $(RAY_VENV)/.installed
+
+.PHONY: test test-all test-ray ray-env demo experiments lint bench clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -14,6 +17,16 @@ test: $(STAMP)
 ## test-all: every test, the slow ones included
 test-all: $(STAMP)
 	$(PY) -m pytest -n 2 -q -m ""
+
+## ray-env: .venv-ray with the [ray] extra (Ray RLlib pins gymnasium==1.2.2, so it lives apart)
+ray-env: $(RAY_STAMP)
+
+$(RAY_STAMP): pyproject.toml scripts/setup.sh
+	VENV=$(RAY_VENV) EXTRAS=dev,ray bash scripts/setup.sh
+
+## test-ray: the Ray tests (local Ray cluster, RLlib's PPO), in .venv-ray
+test-ray: $(RAY_STAMP)
+	$(RAY_VENV)/bin/python -m pytest -q -m "" tests/test_rllib.py tests/test_dataset_ray.py "tests/test_replay.py::test_parallel_precompute_is_bit_identical[ray]"
 
 ## demo: the main job on the built-in defaults
 demo: $(STAMP)
@@ -31,4 +44,4 @@ bench: $(STAMP)
 	$(PY) bench/bench_alhat.py
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) $(RAY_VENV) demo_out .pytest_cache

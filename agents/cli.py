@@ -55,6 +55,28 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     eval_kw = {**cfg, "sites": (args.eval_site,)}
     if args.eval_replay_dir is not None:  # the validation split's own store
         eval_kw.update(source="replay", replay_dir=str(args.eval_replay_dir))
+    if args.algo == "rllib-ppo":
+        from agents.rllib import train_rllib
+
+        if args.policy != "cells" or args.warm_start is not None:
+            raise ValueError("rllib-ppo trains the cells policy without a warm start")
+        rl = train_rllib(
+            steps=args.steps,
+            out=args.out,
+            seed=args.seed,
+            env_kwargs=train_kw,
+            eval_env_kwargs=eval_kw,
+            ray_address=args.ray,
+            env_runners=args.envs,
+            eval_every=max(1, args.eval_freq // max(1, 128 * max(1, args.envs) * 2)),
+            eval_episodes=args.eval_episodes,
+            net_kwargs={"state_conditioning": True} if args.state_conditioning else None,
+            progress=not args.no_progress,
+        )
+        print(json.dumps(asdict(rl), indent=2))
+        return 0
+    if args.ray is not None:
+        raise ValueError("--ray trains with RLlib: use it with --algo rllib-ppo")
     res = train_policy(
         algo=args.algo,
         steps=args.steps,
@@ -155,10 +177,14 @@ def add_parsers(subparsers: Any) -> None:
                               "the training sites, evaluating on a held-out site.")  # fmt: skip
     p.add_argument(
         "--algo",
-        choices=("ppo", "maskable-ppo"),
+        choices=("ppo", "maskable-ppo", "rllib-ppo"),
         default="maskable-ppo",
-        help="MaskablePPO (sb3-contrib, uses action_masks()) or plain PPO",
+        help="MaskablePPO (sb3-contrib, uses action_masks()), plain PPO, or RLlib's PPO with "
+        "the same masking (the [ray] extra)",
     )
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="rllib-ppo: roll out on a Ray cluster at ADDRESS (a local Ray without "
+                   "it); --envs is then the number of env runners")  # fmt: skip
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--envs", type=int, default=4, help="parallel env processes")
     p.add_argument("--out", type=Path, required=True, help="run directory")

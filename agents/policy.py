@@ -19,7 +19,15 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-__all__ = ["BennuCellScores", "BennuFeatures", "init_cell_policy", "policy_kwargs"]
+__all__ = [
+    "BennuCellScores",
+    "BennuFeatures",
+    "CellPolicyNet",
+    "init_cell_policy",
+    "policy_kwargs",
+    "space_from_spec",
+    "space_spec",
+]
 
 MAP_KEYS = ("safety", "entropy", "epistemic", "image")
 
@@ -208,3 +216,56 @@ def policy_kwargs(
         "features_extractor_kwargs": {"cnn_size": cnn_size, **extractor_kwargs},
         "net_arch": net_arch if net_arch is not None else {"pi": [256], "vf": [256]},
     }
+
+
+def space_spec(space: gym.spaces.Dict) -> dict[str, list[int]]:
+    """The shapes of a ``BennuHD-v0`` observation space, JSON-friendly (for a saved policy)."""
+    return {k: [int(n) for n in sub.shape] for k, sub in space.spaces.items()}
+
+
+def space_from_spec(spec: dict[str, list[int]]) -> gym.spaces.Dict:
+    """An observation space with the shapes of ``spec`` (maps uint8 0-255, ``state`` float)."""
+    import numpy as np
+
+    return gym.spaces.Dict({
+        k: (gym.spaces.Box(0, 255, tuple(shape), np.uint8) if k in MAP_KEYS
+            else gym.spaces.Box(-np.inf, np.inf, tuple(shape), np.float32))
+        for k, shape in spec.items()
+    })  # fmt: skip
+
+
+class CellPolicyNet(nn.Module):
+    """Actor-critic of plain torch around :class:`BennuCellScores`: ``(logits, value)``.
+
+    The action logits are the ``G*G`` cell scores themselves (what :func:`init_cell_policy`
+    makes of SB3's head) and the value is a 64-unit MLP on the cell scorer's features. It takes
+    raw observations (maps 0-255, as the env gives them; SB3 scales them before its extractor).
+    RLlib's PPO trains it (:mod:`agents.rllib`); scoring a saved one needs only torch.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Dict, *, grid_size: int = 16,
+                 vf_hidden: int = 64, **extractor_kwargs: Any) -> None:  # fmt: skip
+        super().__init__()
+        self.grid_size = int(grid_size)
+        self.extractor = BennuCellScores(observation_space, grid_size=grid_size,
+                                         **extractor_kwargs)  # fmt: skip
+        self.vf = nn.Sequential(nn.Linear(self.extractor.features_dim, vf_hidden), nn.Tanh(),
+                                nn.Linear(vf_hidden, 1))  # fmt: skip
+
+    def features(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The cell scorer's output for raw observations (maps scaled to [0, 1] here)."""
+        obs = {k: (v.float() / 255.0 if k in MAP_KEYS else v.float())
+               for k, v in observations.items()}  # fmt: skip
+        return self.extractor(obs)
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        """The action logits (one per cell, in action order) from :meth:`features`."""
+        return features[:, : self.grid_size * self.grid_size]
+
+    def value(self, features: torch.Tensor) -> torch.Tensor:
+        """The state value, shape ``(B,)``, from :meth:`features`."""
+        return self.vf(features).squeeze(-1)
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.features(observations)
+        return self.logits(f), self.value(f)

@@ -5,7 +5,8 @@ Names: ``random``, ``nadir``, ``greedy`` (no uncertainty screening), ``greedy-un
 the touchdown dispersion), ``lcb`` (the same on a lower confidence bound of P(safe)),
 ``oracle``, ``ppo:PATH`` and
 ``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model; ``maskable-ppo:default``
-is the shipped policy, :func:`default_policy_path`). Every agent has
+is the shipped policy, :func:`default_policy_path`) and ``rllib-ppo:PATH`` (a ``.pt`` written by
+:func:`agents.rllib.train_rllib`; loading it needs only torch). Every agent has
 ``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
 and ``bind(env)``.
 """
@@ -31,6 +32,7 @@ from agents.selectors import (
 __all__ = [
     "AGENT_NAMES",
     "SB3Agent",
+    "TorchPolicyAgent",
     "default_policy_path",
     "make_agent",
     "make_bennu_env",
@@ -44,7 +46,7 @@ AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
 #: checkpoint (scripts/tune_selectors.py, docs/results/selector_tuning.md)
 EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0}
 LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.5, "lower_bound": 0.5}
-MODEL_PREFIXES = ("ppo", "maskable-ppo")
+MODEL_PREFIXES = ("ppo", "maskable-ppo", "rllib-ppo")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
@@ -148,13 +150,103 @@ class SB3Agent:
         return f"SB3Agent({self.name!r})"
 
 
-def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent:
+class TorchPolicyAgent:
+    """A policy saved by :func:`agents.rllib.train_rllib` (torch only): masked argmax or sample.
+
+    The file holds :class:`agents.policy.CellPolicyNet`'s weights and constructor arguments
+    and the observation shapes; the env's ``action_masks()`` are applied as MaskablePPO does.
+    """
+
+    def __init__(self, net: Any, *, name: str = "rllib-ppo", seed: int | None = None) -> None:
+        self.net = net.eval()
+        self.name = name
+        self.env: Any = None
+        self.provenance: dict[str, Any] = {}
+        self._rng = np.random.default_rng(seed)
+
+    @classmethod
+    def load(cls, path: str | Path, *, device: str = "cpu") -> TorchPolicyAgent:
+        """Read ``path``; ValueError when it is not such a policy file."""
+        import torch
+
+        from agents.policy import CellPolicyNet, space_from_spec
+
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"no saved policy at {path}")
+        try:
+            blob = torch.load(p, map_location=device, weights_only=True)
+            fmt = blob.get("format")
+        except Exception as exc:
+            raise ValueError(f"{p} is not a policy file of agents.rllib: {exc}") from exc
+        if fmt != "bennu-hd-torch-policy-1" or blob.get("net") != "CellPolicyNet":
+            raise ValueError(f"{p} holds format {fmt!r}, not 'bennu-hd-torch-policy-1': write "
+                             "it with agents.rllib.train_rllib")  # fmt: skip
+        net = CellPolicyNet(space_from_spec(blob["observation_spec"]), **blob["net_kwargs"])
+        net.load_state_dict(blob["state_dict"])
+        agent = cls(net, name=f"rllib-ppo:{p}")
+        agent.provenance = dict(blob.get("provenance") or {})
+        return agent
+
+    def bind(self, env: Any) -> TorchPolicyAgent:
+        self.env = env
+        return self
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start of an episode; ``seed`` reseeds the sampling of ``deterministic=False``."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+
+    def logits(self, observation: Any, action_masks: np.ndarray | None = None) -> np.ndarray:
+        """Masked logits ``(B, G*G)`` (``-inf`` on invalid cells) for one or a batch of obs."""
+        import torch
+
+        single = np.ndim(observation["safety"]) == 3
+        obs = {k: torch.as_tensor(np.asarray(v)[None] if single else np.asarray(v))
+               for k, v in observation.items() if k != "action_mask"}  # fmt: skip
+        with torch.no_grad():
+            out = self.net(obs)[0].double().numpy()
+        if action_masks is None and "action_mask" in observation:
+            action_masks = np.asarray(observation["action_mask"]) > 0.5
+        if action_masks is None and self.env is not None:
+            masks = _env_call(self.env, "action_masks")
+            action_masks = masks[0] if single else np.stack(masks)
+        if action_masks is not None:
+            m = np.asarray(action_masks, bool).reshape(out.shape)
+            out = np.where(m, out, -np.inf)
+        return out
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, Any]:
+        single = np.ndim(observation["safety"]) == 3
+        lg = self.logits(observation, action_masks)
+        if deterministic:
+            act = lg.argmax(axis=1)
+        else:
+            p = np.exp(lg - lg.max(axis=1, keepdims=True))
+            p /= p.sum(axis=1, keepdims=True)
+            act = np.array([self._rng.choice(p.shape[1], p=row) for row in p])
+        return (act[0] if single else act), state
+
+    def __repr__(self) -> str:
+        return f"TorchPolicyAgent({self.name!r})"
+
+
+def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent | TorchPolicyAgent:
     """The agent called ``name``, bound to ``env`` when given (see the module docstring)."""
     key = name.strip()
     prefix, _, path = key.partition(":")
     prefix = prefix.lower()
-    agent: Selector | SB3Agent
-    if path and prefix in MODEL_PREFIXES:
+    agent: Selector | SB3Agent | TorchPolicyAgent
+    if path and prefix == "rllib-ppo":
+        agent = TorchPolicyAgent.load(path.strip(), **kw)
+    elif path and prefix in MODEL_PREFIXES:
         if path.strip().lower() == "default":
             path = str(default_policy_path(prefix))
         agent = SB3Agent.load(path, masked=prefix == "maskable-ppo", **kw)
@@ -178,7 +270,7 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent:
     else:
         raise ValueError(
             f"unknown agent {name!r}; choose one of {', '.join(AGENT_NAMES)}, ppo:PATH, "
-            "maskable-ppo:PATH"
+            "maskable-ppo:PATH, rllib-ppo:PATH"
         )
     if env is not None:
         agent.bind(env)
@@ -194,7 +286,8 @@ def parse_agent_list(text: str) -> list[str]:
         prefix, sep, path = n.partition(":")
         if sep:
             if prefix.lower() not in MODEL_PREFIXES or not path:
-                raise ValueError(f"bad agent {n!r}: use ppo:PATH or maskable-ppo:PATH")
+                raise ValueError(f"bad agent {n!r}: use ppo:PATH, maskable-ppo:PATH or "
+                                 "rllib-ppo:PATH")  # fmt: skip
         elif n.lower() not in AGENT_NAMES:
             raise ValueError(f"unknown agent {n!r}; choose from {', '.join(AGENT_NAMES)}")
     return names

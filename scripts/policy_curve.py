@@ -39,9 +39,14 @@ from hd_gym.files import write_atomic
 HEURISTICS = ("greedy", "expected-safety")
 
 
-def variants(counts: list[int], extras: bool) -> list[dict[str, Any]]:
-    """The runs: the plain cell scorer at each scene count; at the largest, the options."""
+def variants(counts: list[int], extras: bool, long_steps: int = 0) -> list[dict[str, Any]]:
+    """The runs: the plain cell scorer at each scene count; at the largest, the options (and
+    the plain scorer for ``long_steps`` steps, when given)."""
     out = [{"name": f"cells-n{n}", "scenes": n} for n in counts]
+    if long_steps:
+        n = max(counts)
+        out.append({"name": f"cells-n{n}-{long_steps // 1000}k", "scenes": n,
+                    "steps": long_steps})  # fmt: skip
     if extras:
         n = max(counts)
         out += [
@@ -83,7 +88,7 @@ def train(v: dict[str, Any], args: argparse.Namespace) -> Path:
                    "sites": ("osprey",)}  # fmt: skip
         train_policy(
             "maskable-ppo",
-            steps=args.steps,
+            steps=int(v.get("steps", args.steps)),
             envs=args.envs,
             out=run,
             seed=args.seed,
@@ -135,18 +140,19 @@ def write_reports(rows: list[dict[str, Any]], heur: dict[str, dict], docs: Path)
         "Osprey, then every model flown on every validation scene beside the heuristics on the "
         "same episodes. Intervals: 95 %, bootstrap over scenes. The test site is not used.",
         "",
-        f"| run | training scenes | validation safe landing % | 95% CI | minus {best_h} (pp) "
-        "| 95% CI (paired) | train minutes |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        f"| run | training scenes | PPO steps | validation safe landing % | 95% CI "
+        f"| minus {best_h} (pp) | 95% CI (paired) | train minutes |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for h, s in heur.items():
         lo, hi = s["ci95"]
-        lines.append(f"| {h} | | {100 * s['safe_rate']:.1f} | {100 * lo:.1f}-{100 * hi:.1f} "
+        lines.append(f"| {h} | | | {100 * s['safe_rate']:.1f} | {100 * lo:.1f}-{100 * hi:.1f} "
                      "| | | |")  # fmt: skip
     for r in rows:
         lo, hi = r["ci95"]
         d = r["vs_best_heuristic"]
-        lines.append(f"| {r['name']} | {r['scenes']} | {100 * r['safe_rate']:.1f} | "
+        lines.append(f"| {r['name']} | {r['scenes']} | {r['steps']:,} | "
+                     f"{100 * r['safe_rate']:.1f} | "
                      f"{100 * lo:.1f}-{100 * hi:.1f} | {100 * d['diff']:+.1f} | "
                      f"{100 * d['ci95'][0]:+.1f} to {100 * d['ci95'][1]:+.1f} | "
                      f"{r['train_minutes']:.1f} |")  # fmt: skip
@@ -200,6 +206,12 @@ def main() -> None:
         help="only the plain scorer (no FiLM / expected reward / warm start)",
     )
     ap.add_argument("--steps", type=int, default=60_000)
+    ap.add_argument(
+        "--long-steps",
+        type=int,
+        default=0,
+        help="also the plain scorer at the largest count for this many steps",
+    )
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--eval-freq", type=int, default=6_000)
     ap.add_argument("--eval-episodes", type=int, default=100)
@@ -214,7 +226,7 @@ def main() -> None:
     args = ap.parse_args()
     args.env_kw = dict(args.env or [])
     counts = [int(c) for c in args.scene_counts.split(",") if c.strip()]
-    vs = variants(counts, not args.no_extras)
+    vs = variants(counts, not args.no_extras, args.long_steps)
     models, minutes = {}, {}
     for v in vs:
         models[v["name"]] = train(v, args)
@@ -227,7 +239,8 @@ def main() -> None:
     rows = []
     for v in vs:
         s = res.summary[v["name"]]
-        rows.append({**v, "safe_rate": s["safe_rate"], "ci95": list(s["safe_rate_ci95"]),
+        rows.append({**v, "steps": int(v.get("steps", args.steps)),
+                     "safe_rate": s["safe_rate"], "ci95": list(s["safe_rate_ci95"]),
                      "false_safe_rate": s["false_safe_rate"],
                      "vs_best_heuristic": paired_vs(res, v["name"], best_h),
                      "best_heuristic": best_h, "train_minutes": minutes[v["name"]],

@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
+EXTRAS=${EXTRAS:-dev}
 PYTHON=${PYTHON:-python3}
 
 need_egl=0
@@ -29,6 +30,6 @@ fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # torch first: the pinned CPU wheel (a looser spec would pull a multi-GB CUDA build).
 "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-"$VENV/bin/python" -m pip install -q -e ".[dev]"
+"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
 touch "$VENV/.installed"
 echo "[setup] done: $VENV"

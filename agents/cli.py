@@ -58,8 +58,9 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     if args.algo == "rllib-ppo":
         from agents.rllib import train_rllib
 
-        if args.policy != "cells" or args.warm_start is not None:
-            raise ValueError("rllib-ppo trains the cells policy without a warm start")
+        if args.policy != "cells" or args.warm_start is not None or args.separate_value:
+            raise ValueError("rllib-ppo trains the cells policy (shared value features) without "
+                             "a warm start")  # fmt: skip
         rl = train_rllib(
             steps=args.steps,
             out=args.out,
@@ -95,6 +96,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         warm_start=args.warm_start,
         warm_start_steps=args.warm_start_steps,
         extractor_kwargs={"state_conditioning": True} if args.state_conditioning else None,
+        separate_value=args.separate_value,
     )
     print(json.dumps(asdict(res), indent=2))
     return 0
@@ -216,6 +218,11 @@ def add_parsers(subparsers: Any) -> None:
         "--state-conditioning",
         action="store_true",
         help="cells policy: modulate the cell features by the state (FiLM)",
+    )
+    p.add_argument(
+        "--separate-value",
+        action="store_true",
+        help="the value function gets its own features extractor (not shared with the policy)",
     )
     p.add_argument(
         "--warm-start",

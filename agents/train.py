@@ -260,6 +260,7 @@ def train_policy(
     verbose: int = 0,
     allow_test_sites: bool = False,
     extractor_kwargs: Mapping[str, Any] | None = None,
+    separate_value: bool = False,
 ) -> TrainResult:
     """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
 
@@ -274,6 +275,8 @@ def train_policy(
     ``warm_start_steps`` decisions on a training env before PPO (:func:`behaviour_clone`);
     the PPO steps count on top of those. ``extractor_kwargs`` go to the features extractor
     (e.g. ``{"state_conditioning": True}`` for :class:`agents.policy.BennuCellScores`).
+    ``separate_value=True`` gives the value function its own features extractor (SB3's
+    ``share_features_extractor=False``), so its gradients do not shape the cell scores.
     """
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
@@ -316,15 +319,14 @@ def train_policy(
         else:
             from stable_baselines3 import PPO as Algo
             from stable_baselines3.common.callbacks import EvalCallback as Eval
+        pkw = policy_kwargs(cnn_size=cnn_size, kind=policy, grid_size=_grid_size(venv),
+                            **dict(extractor_kwargs or {}))  # fmt: skip
+        if separate_value:
+            pkw["share_features_extractor"] = False
         model = Algo(
             "MultiInputPolicy",
             venv,
-            policy_kwargs=policy_kwargs(
-                cnn_size=cnn_size,
-                kind=policy,
-                grid_size=_grid_size(venv),
-                **dict(extractor_kwargs or {}),
-            ),  # fmt: skip
+            policy_kwargs=pkw,
             seed=seed,
             device=device,
             tensorboard_log=tb,
@@ -375,6 +377,7 @@ def train_policy(
             "hyperparameters": hp,
             "cnn_size": cnn_size,
             "policy": policy,
+            "separate_value": bool(separate_value),
             "warm_start": warm_start,
             "warm_start_steps": warm_start_steps if warm_start else 0,
             "warm_start_stats": warm,

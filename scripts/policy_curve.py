@@ -55,6 +55,7 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0) -> list[dict[
              "reward_mode": "expected"},
             {"name": f"film-warm-n{n}", "scenes": n, "state_conditioning": True,
              "warm_start": "expected-safety"},
+            {"name": f"cells-sepvf-n{n}", "scenes": n, "separate_value": True},
         ]  # fmt: skip
     return out
 
@@ -99,6 +100,7 @@ def train(v: dict[str, Any], args: argparse.Namespace) -> Path:
             checkpoint_freq=0,
             warm_start=v.get("warm_start"),
             extractor_kwargs={"state_conditioning": True} if v.get("state_conditioning") else None,
+            separate_value=bool(v.get("separate_value", False)),
             progress=not args.no_progress,
         )
     res = json.loads(done.read_text())

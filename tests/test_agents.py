@@ -481,6 +481,26 @@ def test_train_policy_and_load_it_as_an_agent(tmp_path) -> None:
     assert agent.predict(batch)[0].shape == (2,)
 
 
+def test_separate_value_features(tmp_path) -> None:
+    pytest.importorskip("sb3_contrib")
+    import torch
+    from sb3_contrib import MaskablePPO
+
+    from agents.train import train_policy
+
+    res = train_policy("maskable-ppo", steps=32, envs=1, out=tmp_path / "run", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=0, checkpoint_freq=0, progress=False,
+                       device="cpu", separate_value=True)  # fmt: skip
+    pol = MaskablePPO.load(res.final_model, device="cpu").policy
+    assert not pol.share_features_extractor
+    assert pol.pi_features_extractor is not pol.vf_features_extractor
+    pi = dict(pol.pi_features_extractor.named_parameters())
+    vf = dict(pol.vf_features_extractor.named_parameters())
+    assert pi.keys() == vf.keys() and any(not torch.equal(pi[k], vf[k]) for k in pi)
+    cfg = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert cfg["separate_value"] is True
+
+
 def test_default_policy_name_resolves_to_the_shipped_file(tmp_path, monkeypatch) -> None:
     pytest.importorskip("sb3_contrib")
     import agents.registry as reg

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# BICNet for the landing benchmark's protocol (docs/benchmark.md): trained on the train split's
+# sites (Nightingale, Kingfisher), best.pt chosen on the validation site (Osprey, held-out
+# seed), so that Osprey is as unseen by perception as the test site Sandpiper is. The shipped
+# default checkpoint is the paper's NKO model, which has seen Osprey: with it, a selector or
+# policy chosen on Osprey is chosen where P(safe) is calibrated (ECE 0.018) and reported where
+# it is not (Sandpiper, ECE 0.133).
+#
+# Same regime as the paper's runs (perception.experiments.REGIME, 90 epochs); resumable: run it
+# again after an interruption, or with STOP_AFTER=N to end a sitting after N more epochs.
+# On this 2-core CPU: ~3 min of rendering and ~45 min of training (480 frames x 90 epochs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin/bennu-hd}
+DATA=${DATA:-runs/data}
+OUT=${OUT:-runs/nk}
+WORKERS=${WORKERS:-2}
+for site in nightingale kingfisher; do
+    "$BIN" generate --site "$site" --frames 240 --seed 0 --out "$DATA/$site" --workers "$WORKERS"
+done
+"$BIN" generate --site osprey --frames 32 --seed 1 --out "$DATA/osprey_val" --workers "$WORKERS"
+resume=()
+[ -f "$OUT/last.pt" ] && resume=(--resume)
+"$BIN" train --train "$DATA/nightingale" "$DATA/kingfisher" --val "$DATA/osprey_val" \
+    --out "$OUT" --epochs 90 --loss-resolution full --channels-last --select auroc \
+    --dropout 0.1 ${STOP_AFTER:+--stop-after "$STOP_AFTER"} "${resume[@]}"

@@ -36,19 +36,19 @@ from agents.train import train_policy
 from hd_gym.cliutil import env_kv
 from hd_gym.files import write_atomic
 
-HEURISTICS = ("greedy", "expected-safety")
+HEURISTICS = ("greedy", "greedy-mean", "expected-safety")
 
 
-def variants(counts: list[int], extras: bool, long_steps: int = 0) -> list[dict[str, Any]]:
-    """The runs: the plain cell scorer at each scene count; at the largest, the options (and
-    the plain scorer for ``long_steps`` steps, when given)."""
+def variants(counts: list[int], extras: bool, long_steps: int = 0,
+             extras_at: list[int] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """The runs: the plain cell scorer at each scene count; at the largest (or at each of
+    ``extras_at``), the options; the plain scorer for ``long_steps`` steps at the largest."""
     out = [{"name": f"cells-n{n}", "scenes": n} for n in counts]
     if long_steps:
         n = max(counts)
         out.append({"name": f"cells-n{n}-{long_steps // 1000}k", "scenes": n,
                     "steps": long_steps})  # fmt: skip
-    if extras:
-        n = max(counts)
+    for n in (extras_at or [max(counts)]) if extras else []:
         out += [
             {"name": f"film-n{n}", "scenes": n, "state_conditioning": True},
             {"name": f"film-expected-n{n}", "scenes": n, "state_conditioning": True,
@@ -56,6 +56,7 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0) -> list[dict[
             {"name": f"film-warm-n{n}", "scenes": n, "state_conditioning": True,
              "warm_start": "expected-safety"},
             {"name": f"cells-sepvf-n{n}", "scenes": n, "separate_value": True},
+            {"name": f"cells-warm-gm-n{n}", "scenes": n, "warm_start": "greedy-mean"},
         ]  # fmt: skip
     return out
 
@@ -207,6 +208,11 @@ def main() -> None:
         action="store_true",
         help="only the plain scorer (no FiLM / expected reward / warm start)",
     )
+    ap.add_argument(
+        "--extras-at",
+        default="",
+        help="comma-separated scene counts for the options (default: the largest)",
+    )
     ap.add_argument("--steps", type=int, default=60_000)
     ap.add_argument(
         "--long-steps",
@@ -228,7 +234,8 @@ def main() -> None:
     args = ap.parse_args()
     args.env_kw = dict(args.env or [])
     counts = [int(c) for c in args.scene_counts.split(",") if c.strip()]
-    vs = variants(counts, not args.no_extras, args.long_steps)
+    extras_at = [int(c) for c in args.extras_at.split(",") if c.strip()] or None
+    vs = variants(counts, not args.no_extras, args.long_steps, extras_at)
     models, minutes = {}, {}
     for v in vs:
         models[v["name"]] = train(v, args)

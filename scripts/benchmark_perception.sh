@@ -1,14 +1,13 @@
 #!/usr/bin/env bash
 # BICNet for the landing benchmark's protocol (docs/benchmark.md): trained on the train split's
 # sites (Nightingale, Kingfisher), best.pt chosen on the validation site (Osprey, held-out
-# seed), so that Osprey is as unseen by perception as the test site Sandpiper is. The shipped
-# default checkpoint is the paper's NKO model, which has seen Osprey: with it, a selector or
-# policy chosen on Osprey is chosen where P(safe) is calibrated (ECE 0.018) and reported where
-# it is not (Sandpiper, ECE 0.133).
+# seed), so that perception has not seen Osprey, as it has not seen the test site Sandpiper.
+# The shipped default checkpoint is the paper's NKO model, which was trained on Osprey too.
 #
 # Same regime as the paper's runs (perception.experiments.REGIME, 90 epochs); resumable: run it
 # again after an interruption, or with STOP_AFTER=N to end a sitting after N more epochs.
-# On this 2-core CPU: ~3 min of rendering and ~45 min of training (480 frames x 90 epochs).
+# On this 2-core CPU: ~3 min of rendering and 62 min of training (480 frames x 90 epochs,
+# median 13.2 images/s). Writes perception/weights/bicnet_benchmark.pt at the end.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin/bennu-hd}
@@ -24,3 +23,9 @@ resume=()
 "$BIN" train --train "$DATA/nightingale" "$DATA/kingfisher" --val "$DATA/osprey_val" \
     --out "$OUT" --epochs 90 --loss-resolution full --channels-last --select auroc \
     --dropout 0.1 ${STOP_AFTER:+--stop-after "$STOP_AFTER"} "${resume[@]}"
+if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish and ship
+    exit 0
+fi
+commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+"$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_benchmark.pt \
+    --provenance "bash scripts/benchmark_perception.sh (commit $commit): train on nightingale + kingfisher, best.pt by validation AUROC on osprey_val, regime of perception.experiments.REGIME, 90 epochs"

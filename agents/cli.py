@@ -69,7 +69,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
             eval_env_kwargs=eval_kw,
             ray_address=args.ray,
             env_runners=args.envs,
-            eval_every=max(1, args.eval_freq // max(1, 128 * max(1, args.envs) * 2)),
+            eval_freq=args.eval_freq,
             eval_episodes=args.eval_episodes,
             net_kwargs={"state_conditioning": True} if args.state_conditioning else None,
             progress=not args.no_progress,

@@ -8,7 +8,7 @@ the RL module adds ``log(mask)`` to the logits in every forward pass, so invalid
 never sampled and take no probability in the loss.
 
 The run directory gets ``best_policy.pt`` (the policy scored best on the validation env,
-``eval_episodes`` deterministic episodes on fixed seeds every ``eval_every`` iterations),
+``eval_episodes`` deterministic episodes on fixed seeds every ``eval_freq`` env steps),
 ``final_policy.pt``, ``checkpoint/`` (RLlib's, for resuming), ``evaluations.csv``,
 ``train_config.json`` and ``train_result.json``. The ``.pt`` files need only torch to load:
 ``rllib-ppo:PATH`` in the benchmark (:class:`agents.registry.TorchPolicyAgent`).
@@ -32,9 +32,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.train import EVAL_SITE, PPO_DEFAULTS, TRAIN_SITES
+from agents.train import EVAL_SITE, PPO_DEFAULTS, TRAIN_SITES, protocol_env_kwargs
 from hd_gym.files import write_atomic
-from hd_gym.protocol import DEFAULT_SPLITS
 
 __all__ = ["ENV_NAME", "MaskInObservation", "RLlibResult", "require_rllib", "train_rllib"]
 
@@ -198,7 +197,7 @@ def train_rllib(
     ray_address: str | None = None,
     env_runners: int = 2,
     envs_per_runner: int = 2,
-    eval_every: int = 5,
+    eval_freq: int = 10_000,
     eval_episodes: int = 50,
     algo_kwargs: Mapping[str, Any] | None = None,
     net_kwargs: Mapping[str, Any] | None = None,
@@ -208,7 +207,9 @@ def train_rllib(
 
     ``ray_address``: ``None`` starts a local Ray (``"local"`` too), anything else joins that
     cluster (``ray.init(address=...)``). ``env_runners`` remote env runners (0: rollouts in
-    the driver) with ``envs_per_runner`` envs each. ``algo_kwargs`` override the SB3 run's
+    the driver) with ``envs_per_runner`` envs each; one iteration collects ``n_steps`` per env.
+    The policy is evaluated every ``eval_freq`` env steps (rounded to whole iterations) and
+    at the end. ``algo_kwargs`` override the SB3 run's
     :data:`agents.train.PPO_DEFAULTS` (same names). A run directory with ``checkpoint/``
     resumes from it when the config is the same (ValueError otherwise). The test site is
     refused in training and evaluation, as in :func:`agents.train.train_policy`.
@@ -221,23 +222,13 @@ def train_rllib(
 
     from agents.registry import TorchPolicyAgent
 
-    if steps < 1 or env_runners < 0 or envs_per_runner < 1 or eval_every < 1:
+    if steps < 1 or env_runners < 0 or envs_per_runner < 1 or eval_freq < 1:
         raise ValueError(f"need steps >= 1, env_runners >= 0, envs_per_runner >= 1 and "
-                         f"eval_every >= 1; got {steps}, {env_runners}, {envs_per_runner}, "
-                         f"{eval_every}")  # fmt: skip
+                         f"eval_freq >= 1; got {steps}, {env_runners}, {envs_per_runner}, "
+                         f"{eval_freq}")  # fmt: skip
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    train_kw = dict(env_kwargs or {})
-    train_kw.setdefault("sites", tuple(train_sites))
-    eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
-        **train_kw, "sites": (eval_site,)}  # fmt: skip
-    test_sites = set(DEFAULT_SPLITS["test"].sites)
-    for label, kw in (("evaluation", eval_kw), ("training", train_kw)):
-        if set(kw.get("sites") or ()) & test_sites:
-            raise ValueError(f"the {label} env uses the test site(s) "
-                             f"{sorted(set(kw['sites']) & test_sites)}: policies are chosen on "
-                             f"the validation split ({EVAL_SITE}); the test site is only "
-                             "benchmarked")  # fmt: skip
+    train_kw, eval_kw = protocol_env_kwargs(env_kwargs, eval_env_kwargs, train_sites, eval_site)
     hp = {**PPO_DEFAULTS, **dict(algo_kwargs or {})}
     probe = make_masked_env(train_kw)
     obs_space = gym.spaces.Dict({k: v for k, v in probe.observation_space.spaces.items()
@@ -247,6 +238,7 @@ def train_rllib(
     nkw = {"grid_size": grid, **dict(net_kwargs or {})}
     n_envs = max(1, env_runners) * envs_per_runner
     batch = int(hp["n_steps"]) * n_envs
+    eval_every = max(1, int(eval_freq) // batch)  # iterations between evaluations
     config = {
         "algo": "rllib-ppo",
         "steps": int(steps),
@@ -258,7 +250,7 @@ def train_rllib(
         "env_runners": int(env_runners),
         "envs_per_runner": int(envs_per_runner),
         "train_batch": batch,
-        "eval_every": int(eval_every),
+        "eval_freq": int(eval_freq),
         "eval_episodes": int(eval_episodes),
     }
     cfg_path = out / "train_config.json"

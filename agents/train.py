@@ -40,6 +40,7 @@ __all__ = [
     "TrainResult",
     "behaviour_clone",
     "make_vec_env",
+    "protocol_env_kwargs",
     "train_policy",
 ]
 
@@ -234,6 +235,35 @@ def _grid_size(venv: Any) -> int:
     return g if g * g == n and g > 0 else 16
 
 
+def protocol_env_kwargs(
+    env_kwargs: Mapping[str, Any] | None,
+    eval_env_kwargs: Mapping[str, Any] | None,
+    train_sites: Sequence[str] = TRAIN_SITES,
+    eval_site: str = EVAL_SITE,
+    *,
+    allow_test_sites: bool = False,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The training and evaluation env configs of a run, the test site refused in either.
+
+    ``sites`` defaults to ``train_sites`` for training; the evaluation config defaults to the
+    training one on ``(eval_site,)``. ValueError when either uses a test site, unless
+    ``allow_test_sites``.
+    """
+    train_kw = dict(env_kwargs or {})
+    train_kw.setdefault("sites", tuple(train_sites))
+    eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
+        **train_kw, "sites": (eval_site,)}  # fmt: skip
+    test_sites = set(DEFAULT_SPLITS["test"].sites)
+    for label, kw in (("evaluation", eval_kw), ("training", train_kw)):
+        used = set(kw.get("sites") or ())
+        if used & test_sites and not allow_test_sites:
+            raise ValueError(f"the {label} env uses the test site(s) {sorted(used & test_sites)}: "
+                             f"checkpoints are chosen on the validation split ({EVAL_SITE}) "
+                             "and the test site is only benchmarked (docs/benchmark.md); pass "
+                             "allow_test_sites=True for another protocol")  # fmt: skip
+    return train_kw, eval_kw
+
+
 def train_policy(
     algo: str = "ppo",
     steps: int = 200_000,
@@ -291,18 +321,8 @@ def train_policy(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    train_kw = dict(env_kwargs or {})
-    train_kw.setdefault("sites", tuple(train_sites))
-    eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else {
-        **train_kw, "sites": (eval_site,)}  # fmt: skip
-    test_sites = set(DEFAULT_SPLITS["test"].sites)
-    for label, kw in (("evaluation", eval_kw), ("training", train_kw)):
-        used = set(kw.get("sites") or ())
-        if used & test_sites and not allow_test_sites:
-            raise ValueError(f"the {label} env uses the test site(s) {sorted(used & test_sites)}: "
-                             f"checkpoints are chosen on the validation split ({EVAL_SITE}) "
-                             "and the test site is only benchmarked (docs/benchmark.md); pass "
-                             "allow_test_sites=True for another protocol")  # fmt: skip
+    train_kw, eval_kw = protocol_env_kwargs(env_kwargs, eval_env_kwargs, train_sites, eval_site,
+                                            allow_test_sites=allow_test_sites)  # fmt: skip
 
     hp = {**PPO_DEFAULTS, **dict(algo_kwargs or {})}
     hp["n_steps"] = int(max(8, min(int(hp["n_steps"]), math.ceil(steps / envs))))

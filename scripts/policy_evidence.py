@@ -41,7 +41,9 @@ def rows_of(path: Path, reference: str) -> list[str]:
         cells = [split, f"`{agent}`", str(landed.size), _rate(landed), _rate(called),
                  _rate(landed[called]), _rate(landed[~called])]  # fmt: skip
         if ref is not None and agent != reference:
-            assert r["seed"] == ref["seed"], "episodes differ: not a paired benchmark"
+            if r["seed"] != ref["seed"]:
+                raise ValueError(f"{path}: {agent} and {reference} flew different episodes; "
+                                 "rerun them in one `bennu-hd benchmark`")  # fmt: skip
             other = np.asarray(ref["landed_safe"], bool)
             win, loss = int(np.sum(landed & ~other)), int(np.sum(~landed & other))
             pd = paired_difference(r["scene"], landed.astype(float), other.astype(float),

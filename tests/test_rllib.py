@@ -121,7 +121,7 @@ def test_rllib_ppo_trains_resumes_and_refuses_the_test_site(tmp_path: Path) -> N
 
     kw = dict(env_kwargs={**FAKE, "sites": ("nightingale",)},
               eval_env_kwargs={**FAKE, "sites": ("osprey",)}, env_runners=0, envs_per_runner=2,
-              eval_every=2, eval_episodes=4, algo_kwargs={"n_steps": 32, "batch_size": 32},
+              eval_freq=128, eval_episodes=4, algo_kwargs={"n_steps": 32, "batch_size": 32},
               progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="test site"):
         train_rllib(steps=64, out=tmp_path / "x", **{**kw, "eval_env_kwargs": {

@@ -19,6 +19,7 @@ frames_per_scene``; a TAG descent renders all its frames over the scene ``seed *
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import multiprocessing
@@ -377,6 +378,44 @@ def _manifest(cfg: GeneratorConfig, frames: list[dict] | None) -> dict:
         "complete": frames is not None and len(frames) == cfg.frames,
         "frames": frames or [],
     }
+
+
+# Manifest entries added after datasets were first recorded in checkpoints, with the values
+# the older manifests were made with. Legacy frames of render-2 are byte-identical to the
+# frames rendered before these entries existed (checked by rendering seed 0 of Nightingale
+# with the older code), so a manifest holding exactly these values names the same data as
+# its older form.
+_LATER_MANIFEST_ENTRIES: tuple[tuple[tuple[str, ...], Any], ...] = (
+    (("look",), "legacy"),
+    (("render_version",), "render-2"),
+    (("generator", "look"), "legacy"),
+    (("generator", "sun_incidence_deg"), list(SUN_INCIDENCE_DEG)),
+)
+
+
+def manifest_digests(dataset_dir: str | os.PathLike[str]) -> tuple[str, ...]:
+    """The sha256 of a dataset's ``manifest.json``, then of its older form where it has one.
+
+    The older form drops the entries added since checkpoints began recording manifests, when
+    they hold the values the older datasets were made with (the same frames); a checkpoint
+    that recorded either digest was trained on this data.
+    """
+    path = Path(dataset_dir) / "manifest.json"
+    raw = path.read_bytes()
+    digests = [hashlib.sha256(raw).hexdigest()]
+    try:
+        older = json.loads(raw)
+    except ValueError as exc:
+        raise ValueError(f"unreadable dataset manifest {path}: {exc}") from exc
+    for keys, value in _LATER_MANIFEST_ENTRIES:
+        parent = older
+        for key in keys[:-1]:
+            parent = parent.get(key, {}) if isinstance(parent, dict) else {}
+        if not isinstance(parent, dict) or parent.get(keys[-1]) != value:
+            return tuple(digests)  # made with another setting: no older form
+        del parent[keys[-1]]
+    digests.append(hashlib.sha256(json_bytes(older)).hexdigest())
+    return tuple(digests)
 
 
 def rebuild_frame_list(out_dir: str | os.PathLike[str]) -> list[dict]:

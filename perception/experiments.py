@@ -20,13 +20,13 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from hd_gym.dataset import manifest_digests
 from perception.default import DEFAULT_CHECKPOINT
 from perception.evaluate import Evaluation, evaluate, write_report
 from perception.train import (
     TrainConfig,
     checkpoint_meta,
     load_checkpoint,
-    manifest_sha256,
     train,
 )
 
@@ -136,7 +136,7 @@ def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
     recorded = {Path(k).name: v for k, v in meta.get("manifests", {}).items()}
     for site in want:
         manifest = root / site / "manifest.json"
-        if not manifest.is_file() or recorded.get(site) != manifest_sha256(root / site):
+        if not manifest.is_file() or recorded.get(site) not in manifest_digests(root / site):
             return False
     return True
 

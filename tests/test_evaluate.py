@@ -14,6 +14,7 @@ from scipy.stats import mannwhitneyu
 
 from hd_gym.cli import main
 from hd_gym.dataset import Dataset, generate_dataset
+from hd_gym.files import json_bytes
 from perception import DEFAULT_CHECKPOINT, export_checkpoint, load_default, mc_predict, screen
 from perception.bicnet import BICNet
 from perception.evaluate import PAPER, _gsd_bins, evaluate, markdown_table, write_report
@@ -305,3 +306,35 @@ def test_experiments_reuse_the_shipped_run_only_on_identical_data(
     shutil.copytree(data, copy)
     (copy / "manifest.json").write_text((copy / "manifest.json").read_text() + "\n")
     assert not ex._is_shipped_run(spec, copy.parent, 1, 0)
+
+
+def test_the_shipped_run_is_recognised_from_a_manifest_written_before_looks(
+    data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A checkpoint that recorded a manifest from before ``look``/``render_version`` and the
+    sun range were written still matches today's manifest of the same frames, and only that."""
+    import perception.experiments as ex
+
+    old = tmp_path / "old" / "sandpiper"
+    shutil.copytree(data, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    assert manifest["look"] == "legacy" and manifest["render_version"] == "render-2"
+    for entry in (manifest, manifest["generator"]):  # the manifest as it was written then
+        del entry["look"]
+    del manifest["render_version"], manifest["generator"]["sun_incidence_deg"]
+    (old / "manifest.json").write_bytes(json_bytes(manifest))
+    cfg = TrainConfig(train_dirs=(str(old),), val_dirs=(str(old),), epochs=1, batch_size=2,
+                      crop_size=32, mc_samples=2, threshold_images=2)  # fmt: skip
+    train(cfg, tmp_path / "run", progress=False)
+    shipped = export_checkpoint(tmp_path / "run" / "last.pt", tmp_path / "ship.pt",
+                                provenance="test")  # fmt: skip
+    monkeypatch.setattr(ex, "DEFAULT_CHECKPOINT", shipped)
+    monkeypatch.setattr(ex, "REGIME", {})
+    spec = ex.RunSpec("s", ("sandpiper",), ("sandpiper",), epochs=1)
+    assert ex._is_shipped_run(spec, data.parent, 1, 0)  # today's manifest of those frames
+    other = tmp_path / "other" / "sandpiper"
+    shutil.copytree(data, other)
+    changed = json.loads((other / "manifest.json").read_text())
+    changed["generator"]["sun_incidence_deg"] = [20.0, 80.0]  # frames drawn otherwise
+    (other / "manifest.json").write_bytes(json_bytes(changed))
+    assert not ex._is_shipped_run(spec, other.parent, 1, 0)

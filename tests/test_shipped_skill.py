@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -10,12 +12,18 @@ from hd_gym.dataset import Dataset, generate_dataset
 from perception.bicnet import BICNet
 from perception.default import load_default
 from perception.metrics import auroc
+from perception.train import load_checkpoint
 
 # Fresh terrain seeds (no training or validation dataset uses seed 41), 256 px as in training.
 SITES = ("sandpiper", "nightingale")
 # On these 6 frames: the shipped checkpoint 0.777, the previous one (1,350 iterations) 0.711,
 # eight random initialisations 0.46-0.50 (docs/training.md).
 SKILL_AUROC = 0.74
+# The higher-resolution head's checkpoint (perception/weights/bicnet_hires.pt): 0.839 on these
+# frames; four random initialisations of that topology 0.49-0.53. The bar sits above the
+# official topology's 0.777, so the test also fails if the file held the official model.
+HIRES = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_hires.pt"
+HIRES_SKILL_AUROC = 0.80
 
 
 @pytest.fixture(scope="module")
@@ -52,3 +60,17 @@ def test_a_random_bicnet_fails_the_same_bar(frames, seed: int) -> None:
     torch.manual_seed(seed)
     got = _auroc(BICNet(dropout=0.1), frames)
     assert got < SKILL_AUROC, got
+
+
+def test_hires_checkpoint_beats_the_official_topologys_level(frames) -> None:
+    model, meta = load_checkpoint(HIRES)
+    assert model.head == "hires"
+    got = _auroc(model, frames)
+    assert got >= HIRES_SKILL_AUROC, (got, meta.get("provenance"))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_random_hires_bicnet_fails_its_bar(frames, seed: int) -> None:
+    torch.manual_seed(seed)
+    got = _auroc(BICNet(dropout=0.1, head="hires"), frames)
+    assert got < HIRES_SKILL_AUROC, got

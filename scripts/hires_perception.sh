@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# BICNet with the higher-resolution head (BICNet(head="hires"), docs/training.md) on the paper's
+# NKO experiment: trained on Nightingale + Kingfisher + Osprey (seed 0, 240 frames each),
+# best.pt chosen by validation AUROC on held-out seeds of those sites (<site>_val, seed 1, 32
+# frames each), never on Sandpiper. Otherwise the regime of perception.experiments.REGIME
+# (every label pixel, channels_last, dropout 0.1), 60 epochs.
+#
+# Resumable: run it again after an interruption, or with STOP_AFTER=N to end a sitting after N
+# more epochs. On this 2-core CPU: ~7 min of rendering and 71 min of training (720 frames x 60
+# epochs, median 11.5 images/s). Writes perception/weights/bicnet_hires.pt at the end.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin/bennu-hd}
+DATA=${DATA:-runs/data}
+OUT=${OUT:-runs/hires/nko}
+WORKERS=${WORKERS:-2}
+for site in nightingale kingfisher osprey; do
+    "$BIN" generate --site "$site" --frames 240 --seed 0 --out "$DATA/$site" --workers "$WORKERS"
+    "$BIN" generate --site "$site" --frames 32 --seed 1 --out "$DATA/${site}_val" --workers "$WORKERS"
+done
+resume=()
+[ -f "$OUT/last.pt" ] && resume=(--resume)
+"$BIN" train --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
+    --val "$DATA/nightingale_val" "$DATA/kingfisher_val" "$DATA/osprey_val" \
+    --out "$OUT" --epochs 60 --loss-resolution full --channels-last --select auroc \
+    --dropout 0.1 --head hires ${STOP_AFTER:+--stop-after "$STOP_AFTER"} "${resume[@]}"
+if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish and ship
+    exit 0
+fi
+commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+"$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_hires.pt \
+    --provenance "bash scripts/hires_perception.sh (commit $commit): BICNet head=hires, train on nightingale + kingfisher + osprey, best.pt by validation AUROC on <site>_val (seed 1), regime of perception.experiments.REGIME, 60 epochs"

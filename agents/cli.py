@@ -58,9 +58,10 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     if args.algo == "rllib-ppo":
         from agents.rllib import train_rllib
 
-        if args.policy != "cells" or args.warm_start is not None or args.separate_value:
+        if (args.policy != "cells" or args.warm_start is not None or args.separate_value
+                or args.prior is not None or args.perception_shift is not None):  # fmt: skip
             raise ValueError("rllib-ppo trains the cells policy (shared value features) without "
-                             "a warm start")  # fmt: skip
+                             "a warm start, a prior or a perception shift")  # fmt: skip
         rl = train_rllib(
             steps=args.steps,
             out=args.out,
@@ -97,6 +98,8 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         warm_start_steps=args.warm_start_steps,
         extractor_kwargs={"state_conditioning": True} if args.state_conditioning else None,
         separate_value=args.separate_value,
+        prior=args.prior,
+        perception_shift=args.perception_shift,
     )
     print(json.dumps(asdict(res), indent=2))
     return 0
@@ -223,6 +226,22 @@ def add_parsers(subparsers: Any) -> None:
         "--separate-value",
         action="store_true",
         help="the value function gets its own features extractor (not shared with the policy)",
+    )
+    p.add_argument(
+        "--prior",
+        default=None,
+        metavar="AGENT",
+        help="cells policy: a residual on this heuristic's cell scores (e.g. greedy-mean), "
+        "which it starts as",
+    )
+    p.add_argument(
+        "--perception-shift",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("T", "D"),
+        help="training envs re-draw P(safe)'s calibration every episode: "
+        "sigmoid(a logit P + b), log a ~ U(-T, T), b ~ U(-D, D)",
     )
     p.add_argument(
         "--warm-start",

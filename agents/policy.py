@@ -12,6 +12,7 @@ magnitude). :func:`policy_kwargs` returns the ``policy_kwargs`` for ``PPO("Multi
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -118,6 +119,13 @@ class BennuCellScores(BaseFeaturesExtractor):
     scale ``1 + gamma(s)`` and shift ``beta(s)`` from the compressed state vector, zero at
     initialisation), so one filter bank can score cells differently at 0.4 and 0.2 m
     observation pixels or with little divert budget left.
+
+    ``prior=NAME`` (a heuristic, e.g. ``"greedy-mean"``) reads its cell scores from the
+    observation's ``"prior"`` key (:class:`agents.prior.PriorInObservation`): the cell
+    features are mixed with the prior's map by a 3x3 conv, and the cell scores are
+    ``gain x prior`` plus a learnt residual that starts at zero (``gain`` is learnt, from
+    ``prior_gain``). Such a policy starts as the heuristic: its deterministic action is the
+    heuristic's pick.
     """
 
     def __init__(
@@ -129,6 +137,8 @@ class BennuCellScores(BaseFeaturesExtractor):
         state_dim: int = 32,
         map_keys: tuple[str, ...] = MAP_KEYS,
         state_conditioning: bool = False,
+        prior: str | None = None,
+        prior_gain: float = 20.0,
     ) -> None:
         keys, size, n_state = _inputs(observation_space, map_keys)
         if size % grid_size:
@@ -164,8 +174,33 @@ class BennuCellScores(BaseFeaturesExtractor):
             if not has_state:
                 raise ValueError("state_conditioning needs a 'state' observation")
             self.film = nn.Linear(n_state, 2 * c)
-            nn.init.zeros_(self.film.weight)
-            nn.init.zeros_(self.film.bias)
+        self.prior = prior
+        self.prior_mix: nn.Module | None = None
+        if prior is not None:
+            from agents.prior import PRIOR_KEY
+
+            got = observation_space.spaces.get(PRIOR_KEY)
+            if got is None or tuple(got.shape) != (g2,):
+                raise ValueError(f"prior={prior!r} needs a {PRIOR_KEY!r} observation of "
+                                 f"shape ({g2},) (agents.prior.PriorInObservation); "
+                                 f"got {got}")  # fmt: skip
+            if not prior_gain > 0:
+                raise ValueError(f"prior_gain must be > 0, got {prior_gain}")
+            self.prior_mix = nn.Sequential(nn.Conv2d(c + 1, c, 3, padding=1), nn.ReLU())
+            self.log_prior_gain = nn.Parameter(torch.tensor(math.log(prior_gain)))
+        self.zero_init_()
+
+    def zero_init_(self) -> None:
+        """Zero what starts at zero: FiLM's scale and shift, and with a prior the residual
+        scores. SB3's orthogonal initialisation re-draws every layer of the extractor after
+        construction, so :func:`init_cell_policy` calls this again."""
+        with torch.no_grad():
+            if self.film is not None:
+                self.film.weight.zero_()
+                self.film.bias.zero_()
+            if self.prior is not None:
+                self.score.weight.zero_()
+                self.score.bias.zero_()
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         maps = torch.cat([observations[k].float() for k in self.map_keys], dim=1)
@@ -174,7 +209,14 @@ class BennuCellScores(BaseFeaturesExtractor):
         if self.film is not None:
             gamma, beta = self.film(_compressed_state(observations)).chunk(2, dim=1)
             h = h * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
-        parts = [self.score(h).flatten(1), h.mean(dim=(2, 3))]
+        if self.prior_mix is None:
+            scores = self.score(h).flatten(1)
+        else:
+            g = self.grid_size
+            prior = observations["prior"].float().reshape(-1, 1, g, g)
+            h = self.prior_mix(torch.cat([h, prior], dim=1))
+            scores = self.log_prior_gain.exp() * prior.flatten(1) + self.score(h).flatten(1)
+        parts = [scores, h.mean(dim=(2, 3))]
         if self.state_net is not None:
             parts.append(self.state_net(_compressed_state(observations)))
         return torch.cat(parts, dim=1)
@@ -184,8 +226,14 @@ def init_cell_policy(model: Any, gain: float = 1.0) -> None:
     """Make a PPO model built with :class:`BennuCellScores` start from its cell scores.
 
     Sets the action head to ``gain`` x the identity on the first ``G*G`` features (zero
-    elsewhere, zero bias); the head stays trainable.
+    elsewhere, zero bias); the head stays trainable. Zeroes again what the extractors start
+    at zero (:meth:`BennuCellScores.zero_init_`), which SB3's orthogonal init had re-drawn.
     """
+    pol = model.policy
+    for name in ("features_extractor", "pi_features_extractor", "vf_features_extractor"):
+        ext = getattr(pol, name, None)
+        if isinstance(ext, BennuCellScores):
+            ext.zero_init_()
     net = model.policy.action_net
     n = net.out_features
     with torch.no_grad():

@@ -95,6 +95,15 @@ class SB3Agent:
         self.masked = masked
         self.name = name
         self.env: Any = None
+        # a residual policy (agents.prior) reads its heuristic's scores from the observation
+        policy = model.policy
+        ext = getattr(policy, "pi_features_extractor", None) or policy.features_extractor
+        self.prior: str | None = getattr(ext, "prior", None)
+        self._prior_selector: Any = None
+        if self.prior is not None:
+            from agents.prior import prior_selector
+
+            self._prior_selector = prior_selector(self.prior)
 
     @classmethod
     def load(cls, path: str | Path, *, masked: bool = False, device: str = "auto") -> SB3Agent:
@@ -118,6 +127,8 @@ class SB3Agent:
 
     def bind(self, env: Any) -> SB3Agent:
         self.env = env
+        if self._prior_selector is not None:
+            self._prior_selector.bind(env)
         return self
 
     def reset(self, seed: int | None = None) -> None:
@@ -131,6 +142,10 @@ class SB3Agent:
         deterministic: bool = True,
         action_masks: np.ndarray | None = None,
     ) -> tuple[np.ndarray, Any]:
+        if self._prior_selector is not None:
+            from agents.prior import add_prior
+
+            observation = add_prior(observation, self._prior_selector)
         if self.masked:
             if action_masks is None and self.env is not None:
                 masks = _env_call(self.env, "action_masks")

@@ -291,6 +291,9 @@ def train_policy(
     allow_test_sites: bool = False,
     extractor_kwargs: Mapping[str, Any] | None = None,
     separate_value: bool = False,
+    prior: str | None = None,
+    prior_gain: float = 20.0,
+    perception_shift: tuple[float, float] | None = None,
 ) -> TrainResult:
     """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
 
@@ -307,6 +310,12 @@ def train_policy(
     (e.g. ``{"state_conditioning": True}`` for :class:`agents.policy.BennuCellScores`).
     ``separate_value=True`` gives the value function its own features extractor (SB3's
     ``share_features_extractor=False``), so its gradients do not shape the cell scores.
+    ``prior``: a heuristic (e.g. ``"greedy-mean"``) whose cell scores every env adds to its
+    observations (:class:`agents.prior.PriorInObservation`) and the cells policy starts from,
+    learning a residual on ``prior_gain`` x its scores; the saved model is flown by
+    :class:`agents.registry.SB3Agent`, which adds the scores itself.
+    ``perception_shift=(t, d)``: the training envs (not the evaluation env) re-draw the
+    calibration of P(safe) every episode (:class:`agents.augment.PerceptionShift`).
     """
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
@@ -319,6 +328,25 @@ def train_policy(
 
     from agents.policy import init_cell_policy, policy_kwargs
 
+    extractor_kwargs = dict(extractor_kwargs or {})
+    train_make = eval_make = make_env
+    if perception_shift is not None:
+        from agents.augment import make_shifted_env
+
+        shift = tuple(float(x) for x in perception_shift)
+        if len(shift) != 2 or min(shift) < 0:
+            raise ValueError(f"perception_shift must be (temperature, bias) >= 0, got "
+                             f"{perception_shift}")  # fmt: skip
+        train_make = functools.partial(make_shifted_env, shift, env_id, train_make)
+    if prior is not None:
+        if policy != "cells":
+            raise ValueError(f"prior={prior!r} needs policy='cells', got {policy!r}")
+        from agents.prior import make_prior_env, prior_selector
+
+        prior_selector(prior)  # a bad name fails here, before any env starts
+        train_make = functools.partial(make_prior_env, prior, env_id, train_make)
+        eval_make = functools.partial(make_prior_env, prior, env_id, eval_make)
+        extractor_kwargs.update(prior=prior, prior_gain=float(prior_gain))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     train_kw, eval_kw = protocol_env_kwargs(env_kwargs, eval_env_kwargs, train_sites, eval_site,
@@ -330,7 +358,7 @@ def train_policy(
     tb = str(out / "tb") if importlib.util.find_spec("tensorboard") is not None else None
 
     venv = make_vec_env(envs, train_kw, seed=seed, masked=masked, env_id=env_id,
-                        make_env=make_env)  # fmt: skip
+                        make_env=train_make)  # fmt: skip
     eval_env = None
     try:
         if masked:
@@ -340,7 +368,7 @@ def train_policy(
             from stable_baselines3 import PPO as Algo
             from stable_baselines3.common.callbacks import EvalCallback as Eval
         pkw = policy_kwargs(cnn_size=cnn_size, kind=policy, grid_size=_grid_size(venv),
-                            **dict(extractor_kwargs or {}))  # fmt: skip
+                            **extractor_kwargs)  # fmt: skip
         if separate_value:
             pkw["share_features_extractor"] = False
         model = Algo(
@@ -359,8 +387,8 @@ def train_policy(
         if warm_start is not None:
             from agents.registry import make_bennu_env
 
-            teacher_env = (make_bennu_env(env_id, **train_kw) if make_env is None
-                           else make_env(**train_kw))  # fmt: skip
+            teacher_env = (make_bennu_env(env_id, **train_kw) if train_make is None
+                           else train_make(**train_kw))  # fmt: skip
             try:
                 warm = behaviour_clone(model, teacher_env, warm_start, steps=warm_start_steps,
                                        seed=seed + 20_000, progress=progress)  # fmt: skip
@@ -375,7 +403,7 @@ def train_policy(
             ))  # fmt: skip
         if eval_freq > 0 and eval_episodes > 0:
             eval_env = make_vec_env(1, eval_kw, seed=seed + 10_000, masked=masked,
-                                    env_id=env_id, make_env=make_env)  # fmt: skip
+                                    env_id=env_id, make_env=eval_make)  # fmt: skip
             callbacks.append(Eval(
                 eval_env,
                 n_eval_episodes=eval_episodes,
@@ -398,6 +426,9 @@ def train_policy(
             "cnn_size": cnn_size,
             "policy": policy,
             "separate_value": bool(separate_value),
+            "prior": prior,
+            "prior_gain": float(prior_gain) if prior is not None else None,
+            "perception_shift": list(perception_shift) if perception_shift else None,
             "warm_start": warm_start,
             "warm_start_steps": warm_start_steps if warm_start else 0,
             "warm_start_stats": warm,

@@ -57,6 +57,20 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0,
              "warm_start": "expected-safety"},
             {"name": f"cells-sepvf-n{n}", "scenes": n, "separate_value": True},
             {"name": f"cells-warm-gm-n{n}", "scenes": n, "warm_start": "greedy-mean"},
+            # residual policies: a heuristic's scores in the logits, a learnt correction
+            {"name": f"prior-gm-n{n}", "scenes": n, "prior": "greedy-mean"},
+            {"name": f"prior-gm-warm-n{n}", "scenes": n, "prior": "greedy-mean",
+             "warm_start": "greedy-mean"},
+            {"name": f"prior-es-n{n}", "scenes": n, "prior": "expected-safety"},
+            {"name": f"prior-gm-shift-n{n}", "scenes": n, "prior": "greedy-mean",
+             "perception_shift": [0.5, 1.0]},
+            {"name": f"cells-warm-gm-shift-n{n}", "scenes": n, "warm_start": "greedy-mean",
+             "perception_shift": [0.5, 1.0]},
+            # a residual that stays near its prior: smaller steps and no entropy bonus, which
+            # would otherwise flatten the prior's peaked distribution
+            {"name": f"prior-gm-warm-slow-n{n}", "scenes": n, "prior": "greedy-mean",
+             "warm_start": "greedy-mean",
+             "algo_kwargs": {"learning_rate": 1e-4, "ent_coef": 0.0}},
         ]  # fmt: skip
     return out
 
@@ -102,6 +116,9 @@ def train(v: dict[str, Any], args: argparse.Namespace) -> Path:
             warm_start=v.get("warm_start"),
             extractor_kwargs={"state_conditioning": True} if v.get("state_conditioning") else None,
             separate_value=bool(v.get("separate_value", False)),
+            prior=v.get("prior"),
+            perception_shift=v.get("perception_shift"),
+            algo_kwargs=v.get("algo_kwargs"),
             progress=not args.no_progress,
         )
     res = json.loads(done.read_text())
@@ -176,6 +193,8 @@ def ship(row: dict[str, Any], model: Path, args: argparse.Namespace) -> Path:
     """Copy ``model`` to the package with its provenance."""
     WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
     dest = WEIGHTS_DIR / "maskable-ppo_default.zip"
+    if dest.is_file() and dest.read_bytes() == model.read_bytes():
+        return dest  # already shipped: its provenance names the commit that trained it
     write_atomic(dest, model.read_bytes())
     run = args.out / row["name"]
     prov = {
@@ -258,7 +277,8 @@ def main() -> None:
     print(args.docs.with_suffix(".md").read_text())
     if args.ship:
         best = max(rows, key=lambda r: r["safe_rate"])
-        print("shipped", best["name"], "->", ship(best, models[best["name"]], args))
+        print("shipped", best["name"], "->", ship(best, models[best["name"]], args),
+              "(ties: the first run in the table)")  # fmt: skip
 
 
 if __name__ == "__main__":

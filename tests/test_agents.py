@@ -524,6 +524,144 @@ def test_default_policy_name_resolves_to_the_shipped_file(tmp_path, monkeypatch)
         make_agent("ppo:default")
 
 
+# ------------------------------------------------------------------ residual policies
+
+
+def test_prior_observation_is_the_heuristics_scores_and_passes_the_checker() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    from agents.prior import PriorInObservation
+
+    env = PriorInObservation(FakeBennuEnv(), "greedy-mean")
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    plain = {k: v for k, v in obs.items() if k != "prior"}
+    want = make_agent("greedy-mean", env=FakeBennuEnv()).scores(plain)
+    np.testing.assert_allclose(obs["prior"], want, rtol=1e-6, atol=1e-7)
+    assert env.observation_space["prior"].shape == (G * G,)
+
+
+def test_bad_priors_are_refused() -> None:
+    from agents.prior import prior_selector
+    from agents.train import train_policy
+
+    for name, match in (("oracle", "ground truth"), ("random", "at random"),
+                        ("ppo:x.zip", "heuristic"), ("bumpy", "unknown agent")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            prior_selector(name)
+    with pytest.raises(ValueError, match="policy='cells'"):
+        train_policy("ppo", steps=8, envs=1, out="unused", make_env=FakeBennuEnv,
+                     policy="cnn", prior="greedy-mean")  # fmt: skip
+
+
+def test_residual_policy_starts_as_its_heuristic_on_the_plain_env(tmp_path) -> None:
+    """Untrained (learning rate 0), a prior policy saved, loaded and flown on the plain env
+    picks what greedy-mean picks, under the same masks; trained, it still loads and runs."""
+    pytest.importorskip("sb3_contrib")
+    from agents.train import train_policy
+
+    res = train_policy("maskable-ppo", steps=16, envs=1, out=tmp_path / "run", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=0, checkpoint_freq=0, progress=False,
+                       device="cpu", prior="greedy-mean",
+                       algo_kwargs={"learning_rate": 0.0})  # fmt: skip
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["prior"] == (
+        "greedy-mean"
+    )
+    env = FakeBennuEnv()
+    agent = make_agent(f"maskable-ppo:{res.final_model}", env=env)
+    heuristic = make_agent("greedy-mean", env=env)
+    assert agent.prior == "greedy-mean"
+    picks = []
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        mask = env.action_masks()
+        a = int(agent.predict(obs, action_masks=mask)[0])
+        picks.append(a)
+        assert a == int(heuristic.predict(obs, action_masks=mask)[0])
+    assert len(set(picks)) > 5  # the picks follow the scenes, not a constant
+    batch = batch_observations([env.reset(seed=s)[0] for s in (0, 1)])
+    masks = np.stack([env.action_masks()] * 2)
+    assert agent.predict(batch, action_masks=masks)[0].shape == (2,)
+    res = train_policy("maskable-ppo", steps=64, envs=1, out=tmp_path / "trained", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=32, eval_episodes=2, checkpoint_freq=0,
+                       progress=False, device="cpu", prior="greedy-mean")  # fmt: skip
+    trained = make_agent(f"maskable-ppo:{res.best_model}", env=env)
+    obs, _ = env.reset(seed=0)
+    assert 0 <= int(trained.predict(obs, action_masks=env.action_masks())[0]) < G * G
+
+
+def test_shift_probability_analytic_values() -> None:
+    from agents.augment import shift_probability
+
+    p = np.linspace(0.01, 0.99, 99)
+    np.testing.assert_allclose(shift_probability(p, 1.0, 0.0), p, atol=1e-12)
+    half = shift_probability(np.array([0.5]), 3.0, 0.7)[0]
+    assert half == pytest.approx(1 / (1 + math.exp(-0.7)))  # logit 0.5 = 0: only b counts
+    # logit 0.8 = ln 4: doubled is ln 16, so 16/17
+    assert shift_probability(np.array([0.8]), 2.0, 0.0)[0] == pytest.approx(16 / 17)
+    assert np.all(np.diff(shift_probability(p, 0.6, -1.0)) > 0)  # monotone
+
+
+def test_perception_shift_wrapper_is_seeded_monotone_and_consistent() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    from agents.augment import PerceptionShift
+    from agents.selectors import binary_entropy
+
+    check_env(PerceptionShift(FakeBennuEnv()), skip_render_check=True)
+    base, env = FakeBennuEnv(), PerceptionShift(FakeBennuEnv(), temperature=0.7, bias=1.5)
+    o0, _ = base.reset(seed=5)
+    o1, info = env.reset(seed=5)
+    a, b = info["perception_shift"]
+    assert env.reset(seed=5)[1]["perception_shift"] == (a, b)  # the same seed, the same shift
+    assert env.reset(seed=6)[1]["perception_shift"] != (a, b)
+    env.reset(seed=5)
+    p0 = o0["safety"].astype(float).ravel()
+    p1 = o1["safety"].astype(float).ravel()
+    order = np.argsort(p0, kind="stable")
+    assert np.all(np.diff(p1[order]) >= 0)  # the ranking of the pixels is kept
+    q = np.clip(p0 / 255, 1 / 512, 1 - 1 / 512)
+    want = np.rint(255 / (1 + np.exp(-(a * np.log(q / (1 - q)) + b))))
+    np.testing.assert_array_equal(p1, want)
+    h = binary_entropy(o1["safety"].astype(float) / 255) / math.log(2)
+    np.testing.assert_array_equal(o1["entropy"], np.rint(255 * h).astype(np.uint8))
+    o2, *_ = env.step(int(np.flatnonzero(env.action_masks())[0]))
+    assert o2["safety"].dtype == np.uint8  # the shift holds for the episode's later views
+
+
+def test_train_policy_under_perception_shift_records_it(tmp_path) -> None:
+    pytest.importorskip("sb3_contrib")
+    from agents.train import train_policy
+
+    train_policy("maskable-ppo", steps=16, envs=1, out=tmp_path / "run", seed=0,
+                 make_env=FakeBennuEnv, eval_freq=8, eval_episodes=1, checkpoint_freq=0,
+                 progress=False, device="cpu", prior="greedy-mean",
+                 perception_shift=(0.5, 1.0))  # fmt: skip
+    cfg = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert cfg["perception_shift"] == [0.5, 1.0] and cfg["prior"] == "greedy-mean"
+    with pytest.raises(ValueError, match="perception_shift"):
+        train_policy("maskable-ppo", steps=8, envs=1, out=tmp_path / "bad",
+                     make_env=FakeBennuEnv, perception_shift=(-1.0, 0.0))  # fmt: skip
+
+
+def test_what_starts_at_zero_is_zero_after_sb3s_orthogonal_init(tmp_path) -> None:
+    """SB3 re-draws every extractor layer orthogonally; FiLM (and a prior's residual) must
+    still start at zero, so the policy starts as its cell scores."""
+    pytest.importorskip("sb3_contrib")
+    from sb3_contrib import MaskablePPO
+
+    from agents.train import train_policy
+
+    res = train_policy("maskable-ppo", steps=16, envs=1, out=tmp_path / "run", seed=0,
+                       make_env=FakeBennuEnv, eval_freq=0, checkpoint_freq=0, progress=False,
+                       device="cpu", prior="greedy-mean", algo_kwargs={"learning_rate": 0.0},
+                       extractor_kwargs={"state_conditioning": True})  # fmt: skip
+    ext = MaskablePPO.load(res.final_model, device="cpu").policy.features_extractor
+    for p in (ext.film.weight, ext.film.bias, ext.score.weight, ext.score.bias):
+        assert not p.detach().abs().sum()
+    assert any(p.detach().abs().sum() > 0 for p in ext.trunk.parameters())
+
+
 # ------------------------------------------------------------------------------- CLI
 
 
@@ -539,6 +677,10 @@ def test_train_policy_cli_parser() -> None:
     assert t.func.__name__ == "cmd_train_policy"
     d = ap.parse_args(["train-policy", "--out", "run"])
     assert d.train_sites == ("nightingale", "kingfisher")  # the protocol's train split
+    assert d.prior is None
+    assert ap.parse_args(["train-policy", "--out", "r", "--prior", "greedy-mean"]).prior == (
+        "greedy-mean"
+    )
 
 
 def test_screened_everywhere_still_ranks_by_probability() -> None:

@@ -18,6 +18,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents.selectors import binary_entropy
+from hd_gym.envs.observation import LN2, to_u8
+
 __all__ = ["PerceptionShift", "make_shifted_env", "shift_probability"]
 
 _EPS = 1.0 / 512.0  # half a uint8 step: P of 0 or 255 stays finite in logit space
@@ -28,12 +31,6 @@ def shift_probability(p: np.ndarray, a: float, b: float) -> np.ndarray:
     q = np.clip(np.asarray(p, np.float64), _EPS, 1.0 - _EPS)
     z = a * (np.log(q) - np.log1p(-q)) + b
     return 1.0 / (1.0 + np.exp(-z))
-
-
-def _entropy_u8(p: np.ndarray) -> np.ndarray:
-    q = np.clip(p, 1e-12, 1.0 - 1e-12)
-    h = -(q * np.log(q) + (1.0 - q) * np.log1p(-q)) / math.log(2.0)
-    return np.rint(255.0 * np.clip(h, 0.0, 1.0)).astype(np.uint8)
 
 
 class PerceptionShift(gym.Wrapper):
@@ -57,9 +54,9 @@ class PerceptionShift(gym.Wrapper):
         a, b = self.shift
         out = dict(obs)
         p = shift_probability(np.asarray(obs["safety"], np.float64) / 255.0, a, b)
-        out["safety"] = np.rint(255.0 * p).astype(np.uint8)
-        if "entropy" in obs:
-            out["entropy"] = _entropy_u8(out["safety"].astype(np.float64) / 255.0)
+        out["safety"] = to_u8(255.0 * p)
+        if "entropy" in obs:  # encoded as the env encodes it: [0, ln 2] on 0..255
+            out["entropy"] = to_u8(255.0 / LN2 * binary_entropy(out["safety"] / 255.0))
         return out
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> Any:

@@ -20,6 +20,8 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from agents.prior import PRIOR_KEY
+
 __all__ = [
     "BennuCellScores",
     "BennuFeatures",
@@ -177,8 +179,6 @@ class BennuCellScores(BaseFeaturesExtractor):
         self.prior = prior
         self.prior_mix: nn.Module | None = None
         if prior is not None:
-            from agents.prior import PRIOR_KEY
-
             got = observation_space.spaces.get(PRIOR_KEY)
             if got is None or tuple(got.shape) != (g2,):
                 raise ValueError(f"prior={prior!r} needs a {PRIOR_KEY!r} observation of "
@@ -213,7 +213,7 @@ class BennuCellScores(BaseFeaturesExtractor):
             scores = self.score(h).flatten(1)
         else:
             g = self.grid_size
-            prior = observations["prior"].float().reshape(-1, 1, g, g)
+            prior = observations[PRIOR_KEY].float().reshape(-1, 1, g, g)
             h = self.prior_mix(torch.cat([h, prior], dim=1))
             scores = self.log_prior_gain.exp() * prior.flatten(1) + self.score(h).flatten(1)
         parts = [scores, h.mean(dim=(2, 3))]

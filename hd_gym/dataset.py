@@ -385,11 +385,12 @@ def _manifest(cfg: GeneratorConfig, frames: list[dict] | None) -> dict:
 # frames rendered before these entries existed (checked by rendering seed 0 of Nightingale
 # with the older code), so a manifest holding exactly these values names the same data as
 # its older form.
-_LATER_MANIFEST_ENTRIES: tuple[tuple[tuple[str, ...], Any], ...] = (
-    (("look",), "legacy"),
-    (("render_version",), "render-2"),
-    (("generator", "look"), "legacy"),
-    (("generator", "sun_incidence_deg"), list(SUN_INCIDENCE_DEG)),
+# (section, key, value): section None is the manifest's top level.
+_LATER_MANIFEST_ENTRIES: tuple[tuple[str | None, str, Any], ...] = (
+    (None, "look", "legacy"),
+    (None, "render_version", "render-2"),
+    ("generator", "look", "legacy"),
+    ("generator", "sun_incidence_deg", list(SUN_INCIDENCE_DEG)),
 )
 
 
@@ -407,13 +408,11 @@ def manifest_digests(dataset_dir: str | os.PathLike[str]) -> tuple[str, ...]:
         older = json.loads(raw)
     except ValueError as exc:
         raise ValueError(f"unreadable dataset manifest {path}: {exc}") from exc
-    for keys, value in _LATER_MANIFEST_ENTRIES:
-        parent = older
-        for key in keys[:-1]:
-            parent = parent.get(key, {}) if isinstance(parent, dict) else {}
-        if not isinstance(parent, dict) or parent.get(keys[-1]) != value:
+    for section, key, value in _LATER_MANIFEST_ENTRIES:
+        entry = older if section is None else older.get(section)
+        if not isinstance(entry, dict) or entry.get(key) != value:
             return tuple(digests)  # made with another setting: no older form
-        del parent[keys[-1]]
+        del entry[key]
     digests.append(hashlib.sha256(json_bytes(older)).hexdigest())
     return tuple(digests)
 

@@ -282,9 +282,9 @@ def test_cli_evaluate_writes_report(data: Path, tmp_path: Path, capsys) -> None:
     assert main(["evaluate", "--data", str(tmp_path / "none"), "--out", str(tmp_path)]) != 0
 
 
-def test_experiments_reuse_the_shipped_run_only_on_identical_data(
-    data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _ship_one_epoch_run(data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """Train one epoch on ``data``, ship it as the default checkpoint of
+    ``perception.experiments`` (with an empty regime) and return it with its run spec."""
     import perception.experiments as ex
 
     cfg = TrainConfig(train_dirs=(str(data),), val_dirs=(str(data),), epochs=1, batch_size=2,
@@ -294,7 +294,15 @@ def test_experiments_reuse_the_shipped_run_only_on_identical_data(
                                 provenance="test")  # fmt: skip
     monkeypatch.setattr(ex, "DEFAULT_CHECKPOINT", shipped)
     monkeypatch.setattr(ex, "REGIME", {})
-    spec = ex.RunSpec("s", ("sandpiper",), ("sandpiper",), epochs=1)
+    return shipped, ex.RunSpec("s", ("sandpiper",), ("sandpiper",), epochs=1)
+
+
+def test_experiments_reuse_the_shipped_run_only_on_identical_data(
+    data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import perception.experiments as ex
+
+    shipped, spec = _ship_one_epoch_run(data, tmp_path, monkeypatch)
     runs = tmp_path / "runs"
     assert ex.trained_checkpoint(spec, data.parent, runs, progress=False) == shipped
     assert not (runs / "s").exists()  # nothing trained
@@ -323,14 +331,7 @@ def test_the_shipped_run_is_recognised_from_a_manifest_written_before_looks(
         del entry["look"]
     del manifest["render_version"], manifest["generator"]["sun_incidence_deg"]
     (old / "manifest.json").write_bytes(json_bytes(manifest))
-    cfg = TrainConfig(train_dirs=(str(old),), val_dirs=(str(old),), epochs=1, batch_size=2,
-                      crop_size=32, mc_samples=2, threshold_images=2)  # fmt: skip
-    train(cfg, tmp_path / "run", progress=False)
-    shipped = export_checkpoint(tmp_path / "run" / "last.pt", tmp_path / "ship.pt",
-                                provenance="test")  # fmt: skip
-    monkeypatch.setattr(ex, "DEFAULT_CHECKPOINT", shipped)
-    monkeypatch.setattr(ex, "REGIME", {})
-    spec = ex.RunSpec("s", ("sandpiper",), ("sandpiper",), epochs=1)
+    _, spec = _ship_one_epoch_run(old, tmp_path, monkeypatch)
     assert ex._is_shipped_run(spec, data.parent, 1, 0)  # today's manifest of those frames
     other = tmp_path / "other" / "sandpiper"
     shutil.copytree(data, other)

@@ -116,9 +116,11 @@ def make_vec_env(
 
 def _teacher_data(
     env: Any, teacher: Any, steps: int, seed: int, gamma: float
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """``steps`` (observation, teacher action, discounted return-to-go) triples from ``env``."""
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """``steps`` (observation, teacher action, discounted return-to-go, action mask) samples
+    from ``env``."""
     obs_list: list[dict[str, np.ndarray]] = []
+    mask_list: list[np.ndarray] = []
     actions: list[int] = []
     returns: list[float] = []
     episode = 0
@@ -128,6 +130,7 @@ def _teacher_data(
         masks = env.unwrapped.action_masks()
         action, _ = teacher.predict(obs, deterministic=True, action_masks=masks)
         obs_list.append(obs)
+        mask_list.append(np.asarray(masks, bool))
         actions.append(int(action))
         obs, reward, terminated, truncated, _ = env.step(action)
         rewards.append(float(reward))
@@ -141,7 +144,8 @@ def _teacher_data(
             episode += 1
             obs, _ = env.reset(seed=seed + episode)
     batch = {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
-    return batch, np.asarray(actions, np.int64), np.asarray(returns, np.float32)
+    return (batch, np.asarray(actions, np.int64), np.asarray(returns, np.float32),
+            np.stack(mask_list))  # fmt: skip
 
 
 def behaviour_clone(
@@ -162,15 +166,20 @@ def behaviour_clone(
     ``predict``) for ``steps`` decisions, then fits the policy's action distribution to its
     actions (cross-entropy) and the value head to the discounted returns it obtained (MSE).
     PPO then starts from the teacher's behaviour instead of a uniform policy and can only
-    have to improve on it. Returns the final losses and the teacher's agreement rate.
+    have to improve on it. Returns the final losses and the teacher's agreement rate:
+    ``agreement`` is the share of samples where the policy's deterministic action, as the
+    policy would act (under the env's action masks for a maskable policy), is the teacher's;
+    ``agreement_unmasked`` compares the argmax over every action.
     """
+    import inspect
+
     import torch
     from tqdm import tqdm
 
     from agents.registry import make_agent
 
     agent = make_agent(teacher, env=env) if isinstance(teacher, str) else teacher
-    obs, actions, returns = _teacher_data(env, agent, steps, seed, float(model.gamma))
+    obs, actions, returns, masks = _teacher_data(env, agent, steps, seed, float(model.gamma))
     policy = model.policy
     policy.set_training_mode(True)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
@@ -192,14 +201,20 @@ def behaviour_clone(
             opt.step()
             stats = {"policy_loss": policy_loss.item(), "value_loss": value_loss.item()}
     policy.set_training_mode(False)
+    maskable = "action_masks" in inspect.signature(policy._predict).parameters
     with torch.no_grad():
-        agree = 0
+        agree = agree_unmasked = 0
         for start in range(0, n, batch_size):
             sl = slice(start, start + batch_size)
             obs_t, _ = policy.obs_to_tensor({k: v[sl] for k, v in obs.items()})
-            agree += int((policy._predict(obs_t, deterministic=True).cpu().numpy()
-                          == actions[sl]).sum())  # fmt: skip
-    stats["agreement"] = agree / n
+            free = policy._predict(obs_t, deterministic=True).cpu().numpy()
+            agree_unmasked += int((free == actions[sl]).sum())
+            if maskable:
+                acted = policy._predict(obs_t, deterministic=True,
+                                        action_masks=masks[sl]).cpu().numpy()  # fmt: skip
+                agree += int((acted == actions[sl]).sum())
+    stats["agreement_unmasked"] = agree_unmasked / n
+    stats["agreement"] = (agree if maskable else agree_unmasked) / n
     stats["teacher_mean_return"] = float(returns.mean())
     stats["samples"] = float(n)
     return stats

@@ -423,6 +423,43 @@ def test_behaviour_clone_learns_the_teacher(tmp_path) -> None:
     assert same >= 4  # a uniform policy would match about 20 / G^2 times
 
 
+class _FewCellsEnv(FakeBennuEnv):
+    """The fake env with only four cells allowed: masks decide most of a policy's picks."""
+
+    def action_masks(self) -> np.ndarray:
+        m = np.zeros(G * G, bool)
+        m[[9, 18, 27, 36]] = True
+        return m
+
+
+def test_behaviour_clone_agreement_is_measured_as_a_maskable_policy_acts() -> None:
+    """For MaskablePPO the reported agreement is the masked argmax's: what the policy flies.
+
+    It equals the rate recomputed through the public ``model.predict(..., action_masks=)`` on
+    the same teacher samples, and it can only exceed the unmasked argmax's (the teacher's
+    action is always valid); with four cells allowed and an untrained policy, it does.
+    """
+    pytest.importorskip("sb3_contrib")
+    from sb3_contrib import MaskablePPO
+
+    from agents.policy import policy_kwargs
+    from agents.registry import make_agent
+    from agents.train import _teacher_data, behaviour_clone
+
+    model = MaskablePPO("MultiInputPolicy", _FewCellsEnv(), seed=0, device="cpu", n_steps=64,
+                        policy_kwargs=policy_kwargs(cnn_size=16, kind="cnn"))  # fmt: skip
+    stats = behaviour_clone(model, _FewCellsEnv(), "greedy", steps=200, epochs=0, seed=5,
+                            progress=False)  # fmt: skip
+    env = _FewCellsEnv()
+    obs, actions, _, masks = _teacher_data(env, make_agent("greedy", env=env), 200, 5,
+                                           float(model.gamma))  # fmt: skip
+    assert masks.shape == (len(actions), G * G) and masks[np.arange(len(actions)), actions].all()
+    flown = [int(model.predict({k: v[i] for k, v in obs.items()}, deterministic=True,
+                               action_masks=masks[i])[0]) for i in range(len(actions))]  # fmt: skip
+    assert stats["agreement"] == pytest.approx(np.mean(np.asarray(flown) == actions))
+    assert stats["agreement"] > stats["agreement_unmasked"], stats
+
+
 def test_maskable_ppo_needs_sb3_contrib(monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib.util
 

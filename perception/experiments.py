@@ -34,13 +34,17 @@ __all__ = ["RUNS", "RunSpec", "run_experiments", "trained_checkpoint"]
 
 
 # The training regime of every run (TrainConfig fields), chosen on validation: every label
-# pixel supervised, channels_last, best.pt by validation AUROC; docs/training.md.
+# pixel supervised, channels_last, best.pt by validation AUROC, the higher-resolution head
+# (it beat the paper's topology on validation: AUROC 0.868 against 0.817); docs/training.md.
 REGIME: dict[str, object] = {
     "loss_resolution": "full",
     "channels_last": True,
     "select": "auroc",
     "dropout": 0.1,
+    "head": "hires",
 }
+# epochs of every run: the hires NKO run's validation AUROC gains 0.003 over its last 20
+EPOCHS = 60
 NKO = ("nightingale", "kingfisher", "osprey")
 
 
@@ -56,7 +60,7 @@ class RunSpec:
     train_sites: tuple[str, ...]
     val_sets: tuple[str, ...] = ()
     label_mode: str | None = None  # None: the datasets' own mode (slope & roughness)
-    epochs: int = 90
+    epochs: int = EPOCHS
 
     def __post_init__(self) -> None:
         if not self.val_sets:
@@ -100,6 +104,7 @@ def trained_checkpoint(
     last, best = out / "last.pt", out / "best.pt"
     if last.is_file():
         meta = checkpoint_meta(last)
+        _check_run_regime(spec, last, meta.get("config", {}), seed)
         if meta.get("entropy_threshold") is not None and meta.get("epoch", 0) >= epochs:
             return best
     elif _is_shipped_run(spec, root, epochs, seed):
@@ -116,23 +121,46 @@ def trained_checkpoint(
     return best
 
 
+def _regime_differences(spec: RunSpec, cfg: dict, seed: int,
+                        epochs: int | None = None) -> list[str]:  # fmt: skip
+    """The settings in which a run's recorded TrainConfig ``cfg`` differs from ``spec``.
+
+    A config from before the ``head`` setting reads as the paper's topology; ``epochs`` is
+    compared only when given (a finished run may be resumed to a longer schedule).
+    """
+    want = {**REGIME, "label_mode": spec.label_mode, "seed": seed}
+    if epochs is not None:
+        want["epochs"] = epochs
+    have_cfg = {"head": "official", **cfg}  # runs from before the setting: the paper's topology
+    diffs = [f"{k}={have_cfg.get(k)!r} (want {v!r})" for k, v in want.items()
+             if have_cfg.get(k) != v]  # fmt: skip
+    have = [Path(d).name for d in [*cfg.get("train_dirs", []), *cfg.get("val_dirs", [])]]
+    if have != [*spec.train_sites, *spec.val_sets]:
+        diffs.append(f"datasets {have} (want {[*spec.train_sites, *spec.val_sets]})")
+    return diffs
+
+
+def _check_run_regime(spec: RunSpec, last: Path, cfg: dict, seed: int) -> None:
+    """ValueError when the run in ``last``'s directory was trained under another regime."""
+    diffs = _regime_differences(spec, cfg, seed)
+    if diffs:
+        raise ValueError(
+            f"{last} was trained with {'; '.join(diffs)}: it is a run of another regime "
+            "(perception.experiments.REGIME). Pass another runs directory (--runs) or move "
+            "that run away; it is never resumed or reused under different settings"
+        )
+
+
 def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
     """Whether the shipped checkpoint was trained by ``spec`` on the datasets under ``root``."""
     if not DEFAULT_CHECKPOINT.is_file():
         return False
     meta = checkpoint_meta(DEFAULT_CHECKPOINT)
-    cfg = meta.get("config", {})
-    want = [*spec.train_sites, *spec.val_sets]
-    have = [Path(d).name for d in [*cfg.get("train_dirs", []), *cfg.get("val_dirs", [])]]
-    if (
-        have != want
-        or any(cfg.get(k) != v for k, v in REGIME.items())
-        or cfg.get("label_mode") != spec.label_mode
-        or cfg.get("epochs") != epochs
-        or cfg.get("seed") != seed
-        or meta.get("entropy_threshold") is None
-    ):
+    if _regime_differences(spec, meta.get("config", {}), seed, epochs):
         return False
+    if meta.get("entropy_threshold") is None:
+        return False
+    want = [*spec.train_sites, *spec.val_sets]
     recorded = {Path(k).name: v for k, v in meta.get("manifests", {}).items()}
     for site in want:
         manifest = root / site / "manifest.json"
@@ -204,7 +232,10 @@ def run_experiments(
     res = {k: _eval(ckpts[RESULTS[k]], data[k][0], data[k][1], samples, seed, progress)
            for k in keys}  # fmt: skip
     written: dict[str, dict[str, Path]] = {}
-    chosen = "best.pt by validation AUROC on held-out seeds of the training sites"
+    lengths = sorted({RUNS[n].epochs if epochs is None else epochs for n in names})
+    chosen = ("best.pt by validation AUROC on held-out seeds of the training sites, BICNet "
+              f"head {REGIME.get('head', 'official')!r}, "
+              f"{' / '.join(map(str, lengths))} epochs")  # fmt: skip
     one = {k: v for k, v in res.items() if k.startswith("sandpiper/")}
     if one:
         written["experiment1"] = write_report(

@@ -4,7 +4,8 @@
 # seed), so that perception has not seen Osprey, as it has not seen the test site Sandpiper.
 # The shipped default checkpoint is the paper's NKO model, which was trained on Osprey too.
 #
-# Same regime as the paper's runs (perception.experiments.REGIME, 90 epochs); resumable: run it
+# The paper's topology in the regime its NKO run had (perception.experiments.REGIME but
+# head="official", 90 epochs; the shipped default has since moved to the hires head); resumable: run it
 # again after an interruption, or with STOP_AFTER=N to end a sitting after N more epochs.
 # On this 2-core CPU: ~3 min of rendering and 62 min of training (480 frames x 90 epochs,
 # median 13.2 images/s). Writes perception/weights/bicnet_benchmark.pt at the end.
@@ -28,4 +29,4 @@ if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to 
 fi
 commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
 "$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_benchmark.pt \
-    --provenance "bash scripts/benchmark_perception.sh (commit $commit): train on nightingale + kingfisher, best.pt by validation AUROC on osprey_val, regime of perception.experiments.REGIME, 90 epochs"
+    --provenance "bash scripts/benchmark_perception.sh (commit $commit): train on nightingale + kingfisher, best.pt by validation AUROC on osprey_val, full loss, channels_last, dropout 0.1, official head, 90 epochs"

@@ -7,7 +7,9 @@
 #
 # Resumable: run it again after an interruption, or with STOP_AFTER=N to end a sitting after N
 # more epochs. On this 2-core CPU: ~7 min of rendering and 71 min of training (720 frames x 60
-# epochs, median 11.5 images/s). Writes perception/weights/bicnet_hires.pt at the end.
+# epochs, median 11.5 images/s). Writes the shipped default,
+# perception/weights/bicnet_default.pt, at the end (bicnet_hires.pt until this head became
+# the default; the official topology's NKO run is now bicnet_official.pt).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin/bennu-hd}
@@ -28,5 +30,5 @@ if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to 
     exit 0
 fi
 commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-"$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_hires.pt \
+"$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_default.pt \
     --provenance "bash scripts/hires_perception.sh (commit $commit): BICNet head=hires, train on nightingale + kingfisher + osprey, best.pt by validation AUROC on <site>_val (seed 1), regime of perception.experiments.REGIME, 60 epochs"

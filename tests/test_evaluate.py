@@ -316,6 +316,22 @@ def test_experiments_reuse_the_shipped_run_only_on_identical_data(
     assert not ex._is_shipped_run(spec, copy.parent, 1, 0)
 
 
+def test_experiments_refuse_a_run_directory_of_another_regime(
+    data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A finished run of the paper's topology is not taken for a run of the hires regime."""
+    import perception.experiments as ex
+
+    _, spec = _ship_one_epoch_run(data, tmp_path, monkeypatch)
+    runs = tmp_path / "runs"
+    shutil.copytree(tmp_path / "run", runs / "s")  # trained with head="official"
+    assert ex.trained_checkpoint(spec, data.parent, runs, progress=False) == runs / "s" / "best.pt"
+    monkeypatch.setattr(ex, "REGIME", {"head": "hires"})
+    with pytest.raises(ValueError, match="head='official' \\(want 'hires'\\)"):
+        ex.trained_checkpoint(spec, data.parent, runs, progress=False)
+    assert not ex._is_shipped_run(spec, data.parent, 1, 0)
+
+
 def test_the_shipped_run_is_recognised_from_a_manifest_written_before_looks(
     data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

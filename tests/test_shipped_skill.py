@@ -16,14 +16,15 @@ from perception.train import load_checkpoint
 
 # Fresh terrain seeds (no training or validation dataset uses seed 41), 256 px as in training.
 SITES = ("sandpiper", "nightingale")
-# On these 6 frames: the shipped checkpoint 0.777, the previous one (1,350 iterations) 0.711,
-# eight random initialisations 0.46-0.50 (docs/training.md).
-SKILL_AUROC = 0.74
-# The higher-resolution head's checkpoint (perception/weights/bicnet_hires.pt): 0.839 on these
-# frames; four random initialisations of that topology 0.49-0.53. The bar sits above the
-# official topology's 0.777, so the test also fails if the file held the official model.
-HIRES = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_hires.pt"
-HIRES_SKILL_AUROC = 0.80
+# The shipped default (the higher-resolution head's NKO run): 0.839 on these 6 frames; four
+# random initialisations of that topology 0.49-0.53. The bar sits above the paper topology's
+# 0.777, so the test also fails if the default file held the official model.
+SKILL_AUROC = 0.80
+# The paper's topology (perception/weights/bicnet_official.pt, the default until the hires head
+# won on validation): 0.777; the one before it (1,350 iterations) 0.711; eight random
+# initialisations 0.46-0.50 (docs/training.md).
+OFFICIAL = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_official.pt"
+OFFICIAL_SKILL_AUROC = 0.74
 
 
 @pytest.fixture(scope="module")
@@ -51,26 +52,27 @@ def _auroc(model: BICNet, frames: list[tuple[np.ndarray, np.ndarray]]) -> float:
 
 def test_shipped_checkpoint_ranks_safe_pixels_above_unsafe(frames) -> None:
     model, meta = load_default()
+    assert model.head == "hires"
     got = _auroc(model, frames)
     assert got >= SKILL_AUROC, (got, meta.get("provenance"))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_a_random_bicnet_fails_the_same_bar(frames, seed: int) -> None:
     torch.manual_seed(seed)
-    got = _auroc(BICNet(dropout=0.1), frames)
+    got = _auroc(BICNet(dropout=0.1, head="hires"), frames)
     assert got < SKILL_AUROC, got
 
 
-def test_hires_checkpoint_beats_the_official_topologys_level(frames) -> None:
-    model, meta = load_checkpoint(HIRES)
-    assert model.head == "hires"
+def test_official_topology_checkpoint_has_skill(frames) -> None:
+    model, meta = load_checkpoint(OFFICIAL)
+    assert model.head == "official"
     got = _auroc(model, frames)
-    assert got >= HIRES_SKILL_AUROC, (got, meta.get("provenance"))
+    assert got >= OFFICIAL_SKILL_AUROC, (got, meta.get("provenance"))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_a_random_hires_bicnet_fails_its_bar(frames, seed: int) -> None:
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_random_official_bicnet_fails_its_bar(frames, seed: int) -> None:
     torch.manual_seed(seed)
-    got = _auroc(BICNet(dropout=0.1, head="hires"), frames)
-    assert got < HIRES_SKILL_AUROC, got
+    got = _auroc(BICNet(dropout=0.1), frames)
+    assert got < OFFICIAL_SKILL_AUROC, got

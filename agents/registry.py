@@ -45,7 +45,7 @@ AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
 #: parameters of the risk-aware selectors, chosen on the validation split with the shipped
 #: checkpoint (scripts/tune_selectors.py, docs/results/selector_tuning.md)
 EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0}
-LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.5, "lower_bound": 0.5}
+LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0, "lower_bound": 0.5}
 MODEL_PREFIXES = ("ppo", "maskable-ppo", "rllib-ppo")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 

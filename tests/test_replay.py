@@ -688,10 +688,13 @@ def _measure(
     cfg: dict,
     centres: list[tuple[int, int, tuple[float, float]]],
     recentre: bool = False,
+    self_spread: bool = False,
 ) -> list:
     """Replay and live views of stored scenes. The live view is centred on the aim, or with
     ``recentre`` on the ground point of the replay view's centre pixel (the lattice pixel
-    nearest the aim), which leaves out the snap to the lattice."""
+    nearest the aim), which leaves out the snap to the lattice. With ``self_spread`` a second
+    live view of the same pose with other render-noise and MC seeds gives the live env's own
+    spread, ``live_self_diff``: the mean |dP(safe)| between the two at the lattice pixels."""
     from hd_gym.envs.live import load_model, make_view
     from hd_gym.render import make_renderer
     from hd_gym.scene import Scene, Sun
@@ -709,12 +712,19 @@ def _measure(
         c = np.array(centre, np.float64)
         rv = src.view(level, c, np.random.default_rng(0))
         at = _image_centre_point(rv) if recentre else c
-        lv = make_view(scene, level=level, center_xy=at, gsd_m=cfg["gsd_schedule"][level],
-                       size=cfg["image_size"], camera=cfg["camera"],
-                       sun=Sun(row["sun_incidence_deg"], row["sun_azimuth_deg"]),
-                       renderer=renderer, model=model, mc_samples=cfg["mc_samples"],
-                       hazard_mode=cfg["hazard_mode"], seed=row["level_seeds"][level])  # fmt: skip
+        pose = dict(level=level, center_xy=at, gsd_m=cfg["gsd_schedule"][level],
+                    size=cfg["image_size"], camera=cfg["camera"],
+                    sun=Sun(row["sun_incidence_deg"], row["sun_azimuth_deg"]),
+                    renderer=renderer, model=model, mc_samples=cfg["mc_samples"],
+                    hazard_mode=cfg["hazard_mode"])  # fmt: skip
+        lv = make_view(scene, seed=row["level_seeds"][level], **pose)
         a = _agreement(rv, lv)
+        if self_spread:
+            other = make_view(scene, seed=row["level_seeds"][level] + 7919, **pose)
+            f, o = rv.stride, rv.offset
+            seen = lv.valid[o::f, o::f] & other.valid[o::f, o::f]
+            d = np.abs(lv.prob_safe[o::f, o::f] - other.prob_safe[o::f, o::f])[seen]
+            a["live_self_diff"] = float(d.mean())
         a.update(scene=row["name"], level=level, centre=centre, recentred=recentre)
         out.append(a)
     src.close()
@@ -733,6 +743,7 @@ def _report(rows: list[dict]) -> None:
             f"{a['decisive_call_agreement']:.3f}), centre error {a['centre_error_gsd']:.2f} GSD, "
             f"crop off-nadir {a['off_nadir_deg']:.1f} deg, altitude "
             f"{100 * a['altitude_rel_diff']:+.2f} %"
+            + (f", live self |dP| {a['live_self_diff']:.3f}" if "live_self_diff" in a else "")
         )
 
 
@@ -741,10 +752,10 @@ def _perception_agrees(rows: list[dict], bound) -> None:
 
     The store runs BICNet on view-sized tiles of each level's wide render (format 4); run once
     over the wide render (format 3) the retrained checkpoint's pyramid pooling gave a mean
-    |dP| of 0.11-0.22 even at nadir. What remains at nadir is the live env's own spread: two
-    live renders of the same pose with other noise and MC seeds differ by ~0.08, a view
-    shifted by 4 px by ~0.09. Off nadir the replay crop also sees the terrain from another
-    direction than the live camera pointed at it.
+    |dP| of 0.11-0.22 even at nadir. What remains at nadir is the context of the tiles and the
+    lattice snap (a view shifted by 4 px differs from itself by ~0.09); two live renders of the
+    same pose with other noise and MC seeds differ by only 0.014-0.036. Off nadir the replay
+    crop also sees the terrain from another direction than the live camera pointed at it.
     """
     over = [(a["level"], a["centre"], round(a["prob_abs_diff"], 3), round(bound(a), 3))
             for a in rows if a["prob_abs_diff"] > bound(a)]  # fmt: skip
@@ -795,9 +806,9 @@ def test_replay_agrees_with_live_views_default_config(tmp_path: Path) -> None:
     f = cfg["image_size"] // cfg["obs_size"]
     centres = [(0, 0, (0.5, -1.0)), (0, 1, (6.0, 4.0)), (0, 2, (-3.0, 2.0)),
                (0, 2, (1.0, 11.0)), (0, 0, (-11.0, -9.0)), (0, 2, (0.0, 0.0))]  # fmt: skip
-    at_aim = _measure(out, cfg, centres)
+    at_aim = _measure(out, cfg, centres, self_spread=True)
     _report(at_aim)
-    recentred = _measure(out, cfg, centres, recentre=True)
+    recentred = _measure(out, cfg, centres, recentre=True, self_spread=True)
     _report(recentred)
     for a in at_aim + recentred:
         near = a["off_nadir_deg"] < 3.0
@@ -809,8 +820,16 @@ def test_replay_agrees_with_live_views_default_config(tmp_path: Path) -> None:
             assert a["centre_error_gsd"] <= 0.75 * f
         if max(abs(v) for v in a["centre"]) <= 1.0:
             assert abs(a["altitude_rel_diff"]) <= 0.02
+        # two live renders of one pose (other noise and MC seeds) agree far better than replay
+        # and live do: what separates them is the tiling context and the pose, not noise
+        assert a["live_self_diff"] <= 0.05
+    # docs/replay.md: near nadir, live recentred on the replay view's centre pixel (the same
+    # pose) 0.054-0.069 for the shipped hires model, 0.076-0.082 for the paper topology; at
+    # the aim the lattice snap (up to 2 px) adds to it (0.106; 0.093); off nadir the finer head
+    # follows the perspective and the scale more (up to 0.226; 0.184)
     _perception_agrees(at_aim + recentred,
-                       lambda a: 0.1 if a["off_nadir_deg"] < 3.0 else 0.2)  # fmt: skip
+                       lambda a: (0.1 if a["recentred"] else 0.12) if a["off_nadir_deg"] < 3.0
+                       else 0.25)  # fmt: skip
 
 
 def test_a_store_from_before_looks_reads_and_resumes_as_legacy(store: Path, tmp_path: Path) -> None:

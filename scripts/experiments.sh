@@ -3,11 +3,12 @@
 #   1. render the datasets (240 survey frames per site, 32 validation frames per site on
 #      other terrain seeds, the 42-frame TAG descent);
 #   2. train NKO (the shipped default), NKO on roughness-only labels and KOS, 256 px, the
-#      regime of perception.experiments.REGIME; best.pt chosen on the validation frames;
+#      regime of perception.experiments.REGIME (the hires head, 60 epochs); best.pt chosen on
+#      the validation frames;
 #   3. evaluate (8 MC samples) and write docs/results/experiment{1,2}.{json,md,png}.
 # Every step resumes where an interrupted run stopped (a run may be spread over sittings:
 # interrupt it and run the script again). On a 2-core CPU: about 7 min of rendering, about
-# 60 s per epoch of each run (docs/training.md), 10 min of evaluation. RESULTS=... limits
+# 70 s per epoch of each run (docs/training.md), 10 min of evaluation. RESULTS=... limits
 # the rows (e.g. RESULTS=sandpiper/slope_roughness,tag/nko trains only NKO).
 set -euo pipefail
 cd "$(dirname "$0")/.."

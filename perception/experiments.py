@@ -156,9 +156,9 @@ def _is_shipped_run(spec: RunSpec, root: Path, epochs: int, seed: int) -> bool:
     if not DEFAULT_CHECKPOINT.is_file():
         return False
     meta = checkpoint_meta(DEFAULT_CHECKPOINT)
-    if _regime_differences(spec, meta.get("config", {}), seed, epochs):
-        return False
-    if meta.get("entropy_threshold") is None:
+    if meta.get("entropy_threshold") is None or _regime_differences(
+        spec, meta.get("config", {}), seed, epochs
+    ):
         return False
     want = [*spec.train_sites, *spec.val_sets]
     recorded = {Path(k).name: v for k, v in meta.get("manifests", {}).items()}

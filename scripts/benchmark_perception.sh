@@ -2,11 +2,11 @@
 # BICNet for the landing benchmark's protocol (docs/benchmark.md): trained on the train split's
 # sites (Nightingale, Kingfisher), best.pt chosen on the validation site (Osprey, held-out
 # seed), so that perception has not seen Osprey, as it has not seen the test site Sandpiper.
-# The shipped default checkpoint is the paper's NKO model, which was trained on Osprey too.
+# The shipped default checkpoint is the NKO model (hires head), which was trained on Osprey too.
 #
-# The paper's topology in the regime its NKO run had (perception.experiments.REGIME but
-# head="official", 90 epochs; the shipped default has since moved to the hires head); resumable: run it
-# again after an interruption, or with STOP_AFTER=N to end a sitting after N more epochs.
+# The paper's topology in the regime of the paper-topology NKO run (perception.experiments.REGIME
+# but head="official", 90 epochs). Resumable: run it again after an interruption, or with
+# STOP_AFTER=N to end a sitting after N more epochs.
 # On this 2-core CPU: ~3 min of rendering and 62 min of training (480 frames x 90 epochs,
 # median 13.2 images/s). Writes perception/weights/bicnet_benchmark.pt at the end.
 set -euo pipefail

@@ -640,15 +640,15 @@ def test_cli_parser_and_main(tmp_path: Path, store: Path, capsys: pytest.Capture
 # ------------------------------------------------------------ agreement with the live path
 
 
+def _on_lattice(replay, a: np.ndarray) -> np.ndarray:  # noqa: ANN001 - a replay View
+    """The entries of a full-resolution (S, S) live map at ``replay``'s lattice pixels."""
+    return a[replay.offset :: replay.stride, replay.offset :: replay.stride]
+
+
 def _agreement(replay, live) -> dict[str, float]:  # noqa: ANN001 - two Views
     """Live-vs-replay figures of one view pair at the replay view's lattice pixels (see
     docs/replay.md): the live maps are (S, S), the replay maps one pixel in f x f."""
-    f, o = replay.stride, replay.offset
-
-    def lat(a: np.ndarray) -> np.ndarray:
-        return a[o::f, o::f]
-
-    label, prob, valid = lat(live.label), lat(live.prob_safe), lat(live.valid)
+    label, prob, valid = (_on_lattice(replay, m) for m in (live.label, live.prob_safe, live.valid))
     assert label.shape == replay.label.shape
     both = (replay.label != 255) & (label != 255)
     seen = replay.valid & valid
@@ -721,10 +721,9 @@ def _measure(
         a = _agreement(rv, lv)
         if self_spread:
             other = make_view(scene, seed=row["level_seeds"][level] + 7919, **pose)
-            f, o = rv.stride, rv.offset
-            seen = lv.valid[o::f, o::f] & other.valid[o::f, o::f]
-            d = np.abs(lv.prob_safe[o::f, o::f] - other.prob_safe[o::f, o::f])[seen]
-            a["live_self_diff"] = float(d.mean())
+            seen = _on_lattice(rv, lv.valid) & _on_lattice(rv, other.valid)
+            d = np.abs(_on_lattice(rv, lv.prob_safe) - _on_lattice(rv, other.prob_safe))
+            a["live_self_diff"] = float(d[seen].mean())
         a.update(scene=row["name"], level=level, centre=centre, recentred=recentre)
         out.append(a)
     src.close()

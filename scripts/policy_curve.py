@@ -6,11 +6,12 @@
 Every variant trains on the train split's replay store (Nightingale + Kingfisher), limited to
 its first ``N / 2`` scenes a site (``replay_scenes``), keeps the checkpoint that
 ``MaskableEvalCallback`` scores best on the validation store (Osprey), and that checkpoint is
-then flown on every validation scene (``--val-episodes`` each) beside greedy and
-expected-safety, on the same episodes: the validation safe-landing rate, its scene-bootstrap
-interval and the paired difference against the better heuristic. The test split is never
-touched. A variant whose run directory already has ``train_result.json`` is not retrained, so
-an interrupted run resumes with the variants it lacks (a variant itself restarts).
+then flown on every validation scene (``--val-episodes`` each) beside the heuristics of
+``HEURISTICS`` on the same episodes: the validation safe-landing rate, its scene-bootstrap
+interval and the paired difference against the best of them. ``--only`` runs a subset.
+The test split is never touched. A variant whose run directory already has
+``train_result.json`` is not retrained, so an interrupted run resumes with the variants it
+lacks (a variant itself restarts).
 
 ``--ship`` copies the variant with the highest validation safe-landing rate to
 ``agents/weights/maskable-ppo_default.zip`` with its provenance beside it (``.json``: the
@@ -36,7 +37,7 @@ from agents.train import train_policy
 from hd_gym.cliutil import env_kv
 from hd_gym.files import write_atomic
 
-HEURISTICS = ("greedy", "greedy-mean", "expected-safety")
+HEURISTICS = ("greedy", "greedy-uncertainty", "greedy-mean", "expected-safety", "lcb")
 
 
 def variants(counts: list[int], extras: bool, long_steps: int = 0,
@@ -71,6 +72,10 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0,
             {"name": f"prior-gm-warm-slow-n{n}", "scenes": n, "prior": "greedy-mean",
              "warm_start": "greedy-mean",
              "algo_kwargs": {"learning_rate": 1e-4, "ent_coef": 0.0}},
+            # the same on lcb, the best heuristic on validation with the default checkpoint
+            {"name": f"cells-warm-lcb-n{n}", "scenes": n, "warm_start": "lcb"},
+            {"name": f"prior-lcb-warm-slow-n{n}", "scenes": n, "prior": "lcb",
+             "warm_start": "lcb", "algo_kwargs": {"learning_rate": 1e-4, "ent_coef": 0.0}},
         ]  # fmt: skip
     return out
 
@@ -249,12 +254,21 @@ def main() -> None:
     ap.add_argument("--ship", action="store_true", help="ship the best run on validation")
     ap.add_argument("--env", type=env_kv, action="append", metavar="KEY=VALUE",
                     help="env config override for every env (repeatable)")  # fmt: skip
+    ap.add_argument("--only", default="",
+                    help="comma-separated variant names to run (default: all of them)")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     args.env_kw = dict(args.env or [])
     counts = [int(c) for c in args.scene_counts.split(",") if c.strip()]
     extras_at = [int(c) for c in args.extras_at.split(",") if c.strip()] or None
     vs = variants(counts, not args.no_extras, args.long_steps, extras_at)
+    if args.only:
+        want = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = sorted(set(want) - {v["name"] for v in vs})
+        if unknown:
+            ap.error(f"--only names no variant of these counts: {unknown}; "
+                     f"the variants are {[v['name'] for v in vs]}")  # fmt: skip
+        vs = [v for v in vs if v["name"] in want]
     models, minutes = {}, {}
     for v in vs:
         models[v["name"]] = train(v, args)

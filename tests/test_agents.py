@@ -844,13 +844,18 @@ def test_shipped_policy_loads_and_fits_the_default_env() -> None:
     """The committed maskable-ppo:default answers on the default env's observation space."""
     pytest.importorskip("sb3_contrib")
     import gymnasium as gym
+    from gymnasium import spaces
 
     import hd_gym  # noqa: F401
+    from agents.prior import PRIOR_KEY
 
     agent = make_agent("maskable-ppo:default", device="cpu")
     env = gym.make("BennuHD-v0")
     try:
-        assert agent.model.observation_space == env.observation_space
+        model_space = dict(agent.model.observation_space.spaces)
+        if agent.prior is not None:  # a residual policy: the agent adds its heuristic's scores
+            assert model_space.pop(PRIOR_KEY).shape == (env.action_space.n,)
+        assert spaces.Dict(model_space) == env.observation_space
         assert agent.model.action_space == env.action_space
         obs = env.observation_space.sample()
         mask = np.zeros(env.action_space.n, bool)

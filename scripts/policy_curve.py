@@ -32,12 +32,16 @@ from typing import Any
 import numpy as np
 
 from agents.benchmark import run_benchmark
-from agents.registry import WEIGHTS_DIR, make_agent
+from agents.registry import AGENT_NAMES, WEIGHTS_DIR, make_agent
 from agents.train import train_policy
 from hd_gym.cliutil import env_kv
 from hd_gym.files import write_atomic
 
-HEURISTICS = ("greedy", "greedy-uncertainty", "greedy-mean", "expected-safety", "lcb")
+# every selector of the registry that reads BICNet's maps (not the baselines, not the oracle)
+HEURISTICS = tuple(a for a in AGENT_NAMES if a not in ("random", "nadir", "oracle"))
+# a residual that stays near its prior: smaller steps and no entropy bonus, which would
+# otherwise flatten the prior's peaked distribution
+SLOW = {"learning_rate": 1e-4, "ent_coef": 0.0}
 
 
 def variants(counts: list[int], extras: bool, long_steps: int = 0,
@@ -67,15 +71,12 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0,
              "perception_shift": [0.5, 1.0]},
             {"name": f"cells-warm-gm-shift-n{n}", "scenes": n, "warm_start": "greedy-mean",
              "perception_shift": [0.5, 1.0]},
-            # a residual that stays near its prior: smaller steps and no entropy bonus, which
-            # would otherwise flatten the prior's peaked distribution
             {"name": f"prior-gm-warm-slow-n{n}", "scenes": n, "prior": "greedy-mean",
-             "warm_start": "greedy-mean",
-             "algo_kwargs": {"learning_rate": 1e-4, "ent_coef": 0.0}},
+             "warm_start": "greedy-mean", "algo_kwargs": SLOW},
             # the same on lcb, the best heuristic on validation with the default checkpoint
             {"name": f"cells-warm-lcb-n{n}", "scenes": n, "warm_start": "lcb"},
             {"name": f"prior-lcb-warm-slow-n{n}", "scenes": n, "prior": "lcb",
-             "warm_start": "lcb", "algo_kwargs": {"learning_rate": 1e-4, "ent_coef": 0.0}},
+             "warm_start": "lcb", "algo_kwargs": SLOW},
         ]  # fmt: skip
     return out
 

@@ -40,6 +40,7 @@ from hd_gym import camera as cam
 from hd_gym import terrain, viz
 from hd_gym.files import FileError, json_bytes, npz_bytes, write_atomic
 from hd_gym.hazard import MODES
+from hd_gym.looks import LOOK_VERSIONS, look_version_entry, stale_look_version
 from hd_gym.render import LOOKS, RENDER_VERSION, RENDERERS, Renderer, make_renderer
 from hd_gym.scene import Scene, Sun
 
@@ -373,6 +374,7 @@ def _manifest(cfg: GeneratorConfig, frames: list[dict] | None) -> dict:
         "terrain_version": terrain.TERRAIN_VERSION,
         "render_version": RENDER_VERSION,
         "look": cfg.look,
+        **look_version_entry(cfg.look),
         "generator": cfg.to_dict(),
         "sampling": cfg.sampling(),
         "complete": frames is not None and len(frames) == cfg.frames,
@@ -448,9 +450,17 @@ def _check_existing(out: Path, cfg: GeneratorConfig) -> None:
                              "(no manifest.json): choose another directory")  # fmt: skip
         return
     try:
-        old = json.loads(path.read_text())["generator"]
+        manifest = json.loads(path.read_text())
+        old = manifest["generator"]
     except (OSError, ValueError, KeyError) as exc:
         raise ValueError(f"unreadable dataset manifest {path}: {exc}") from exc
+    was = stale_look_version(cfg.look, manifest) if old.get("look") == cfg.look else None
+    if was is not None:
+        raise ValueError(
+            f"{out} holds {cfg.look!r} frames of look version {was}; this version renders "
+            f"{LOOK_VERSIONS[cfg.look]} (docs/rendering.md): resuming would mix the two, "
+            "so generate into another directory"
+        )
     new = cfg.to_dict()
     # a manifest from before a setting existed was made with that setting's default
     defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default

@@ -50,17 +50,17 @@ VARIANTS = {  # overrides of the look's relief (hd_gym.looks.OCAMS_MICRO)
     "chosen": {},
     "smooth-rock": {"rock_rms_m": 0.0015},
     "speckled-fines": {"fines_albedo_power": 0.5},
-    "dense": {"coverage": 2.0},
+    "dense": {"coverage": 3.0},
     "sparse": {"coverage": 0.7},
     "contrasty-clasts": {"albedo_sigma": 0.6},
     "dark-floor": {"floor_albedo": 0.5},
 }
 TIE = 0.005  # clf_A differences below this are ties (a few hundred test patches per side)
-SENSOR_GRID = {
-    "gamma": [0.5, 0.6, 0.7, 0.85],
-    "psf_sigma_px": [0.45, 0.6, 0.8],
+SENSOR_GRID = {  # exposure below the 99th percentile: the real frames' patches are bright
+    "gamma": [0.45, 0.55, 0.65],  # to their 99th percentile almost everywhere (170-208 DN)
+    "psf_sigma_px": [0.5, 0.6, 0.7],
     "bias_dn": [0.5],
-    "exposure_percentile": [99.0, 99.7],
+    "exposure_percentile": [95.0, 96.0, 97.0, 98.0, 99.0],
 }
 
 

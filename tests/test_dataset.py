@@ -16,6 +16,7 @@ from hd_gym.dataset import (
     generate_dataset,
     leave_one_site_out,
 )
+from hd_gym.looks import FIRST_LOOK_VERSIONS, LOOK_VERSIONS
 
 SMALL = dict(site="sandpiper", size=64, extent_m=12.8, progress=False)
 
@@ -199,6 +200,17 @@ def test_look_and_sun_range_are_recorded_and_checked(four: Path, tmp_path: Path)
     with pytest.raises(ValueError, match="sun_incidence_deg"):
         generate_dataset(tmp_path / "bad", frames=2, seed=3, sun_incidence_deg=(80.0, 95.0),
                          **SMALL)  # fmt: skip
+    # the ocams look records its version; frames of an earlier version are never resumed
+    assert ds.manifest["look_version"] == LOOK_VERSIONS["ocams"] != FIRST_LOOK_VERSIONS["ocams"]
+    assert "look_version" not in legacy.manifest  # legacy manifests are as they always were
+    path = out / "manifest.json"
+    m = json.loads(path.read_text())
+    del m["look_version"]  # as the first ocams datasets were written
+    path.write_text(json.dumps(m))
+    (out / "frames" / "00001.json").unlink()
+    with pytest.raises(ValueError, match="look version ocams-1.*another directory"):
+        generate_dataset(out, frames=2, seed=3, frames_per_scene=2, look="ocams",
+                         sun_incidence_deg=(75.0, 80.0), **SMALL)  # fmt: skip
 
 
 def test_a_manifest_from_before_looks_resumes_as_legacy(tmp_path: Path) -> None:

@@ -846,3 +846,16 @@ def test_a_store_from_before_looks_reads_and_resumes_as_legacy(store: Path, tmp_
     with pytest.raises(ValueError, match="look"):
         pc.precompute(copy, sites=[SITE], scenes_per_site=2, seed=3,
                       config=tiny(look="ocams"), progress=False)  # fmt: skip
+
+
+def test_a_store_of_an_earlier_ocams_look_is_refused(store: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "ocams1"
+    shutil.copytree(store, copy)
+    m = json.loads((copy / "manifest.json").read_text())
+    m["config"]["look"] = "ocams"  # an ocams store written before the look had a version
+    (copy / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ValueError, match="look_version='ocams-1'.*ocams-2"):
+        ReplaySource(copy, config=tiny(look="ocams"))
+    m["config"]["look_version"] = "ocams-2"
+    (copy / "manifest.json").write_text(json.dumps(m))
+    ReplaySource(copy, config=tiny(look="ocams")).close()

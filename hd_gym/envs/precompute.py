@@ -284,6 +284,9 @@ class ReplayConfig:
         d["entropy_threshold"] = float(entropy_threshold)
         d["terrain_version"] = _terrain_version()
         d["hazard_params"] = self.hazard_params()
+        from hd_gym.looks import look_version_entry
+
+        d.update(look_version_entry(self.look))  # legacy stores keep the settings they had
         return d
 
 

@@ -244,8 +244,13 @@ class ReplaySource:
         if cfg.reach_m > reach + 1e-9:
             bad.append(f"start_jitter_m + divert_budget_m = {cfg.reach_m} m in the config but "
                        f"the store covers {reach} m")  # fmt: skip
+        from hd_gym.looks import LOOK_VERSIONS, stale_look_version
         from hd_gym.terrain import TERRAIN_VERSION
 
+        was = stale_look_version(cfg.look, stored)
+        if was is not None:
+            bad.append(f"look_version={was!r} in the store but {LOOK_VERSIONS[cfg.look]!r} "
+                       f"in this code (the {cfg.look!r} look changed)")  # fmt: skip
         if stored.get("terrain_version") != TERRAIN_VERSION:
             bad.append(
                 f"terrain_version={stored.get('terrain_version')!r} in the store but "

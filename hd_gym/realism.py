@@ -22,6 +22,7 @@ clipped to 0 is skipped too (the rule cannot tell it from space).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -34,6 +35,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from hd_gym import reference, viz
+from hd_gym.files import write_atomic
 
 PATCH = 64
 BACKGROUND_SHARE = 0.5
@@ -61,6 +63,14 @@ FEATURES: tuple[str, ...] = (
     "psd_slope_high",
     *(f"blobs_s{s:g}" for s in BLOB_SIGMAS),
 )
+# The feature groups the report scores alone and left out (each feature in exactly one)
+FEATURE_GROUPS: dict[str, tuple[str, ...]] = {
+    "histogram": ("mean", "std", "median", *(f"p{q:02d}" for q in _QUANTILES), "p99",
+                  "frac_below_5", "frac_10_35"),
+    "gradients": ("grad_mean", "grad_std", "grad_coherence"),
+    "spectrum": ("psd_slope_low", "psd_slope_high"),
+    "blobs": tuple(f"blobs_s{s:g}" for s in BLOB_SIGMAS),
+}  # fmt: skip
 FEATURE_DOC: dict[str, str] = {
     "mean": "grey mean (DN)",
     "std": "grey standard deviation (DN)",
@@ -424,6 +434,23 @@ def real_vs_rendered(table: PatchTable, seed: int = 0, l2: float = 1e-2) -> list
     return out
 
 
+def group_ablation(table: PatchTable, seed: int = 0,
+                   l2: float = 1e-2) -> dict[str, dict[str, float]]:  # fmt: skip
+    """Which feature groups tell rendered from real: for every group of
+    :data:`FEATURE_GROUPS`, the mean balanced accuracy of :func:`real_vs_rendered` (same
+    split and seed) on that group's features alone and on all the others."""
+    out = {}
+    for name, feats in FEATURE_GROUPS.items():
+        cols = np.isin(np.array(FEATURES), feats)
+        scores = {}
+        for tag, keep in (("alone", cols), ("without", ~cols)):
+            sub = dataclasses.replace(table, features=table.features[:, keep])
+            accs = [r.balanced_accuracy for r in real_vs_rendered(sub, seed, l2)]
+            scores[tag] = round(float(np.mean(accs)), 4)
+        out[name] = scores
+    return out
+
+
 def real_vs_real(table: PatchTable, l2: float = 1e-2) -> dict[str, list[HoldoutResult]]:
     """The floor: the same classifier on real against real, on the real rows of ``table``.
 
@@ -534,6 +561,7 @@ class RealismReport:
     real_vs_rendered: list[dict[str, Any]]
     floor: dict[str, list[dict[str, Any]]]
     gaps: list[FeatureGap] = field(default_factory=list)
+    groups: dict[str, dict[str, float]] = field(default_factory=dict)  # group_ablation
 
     def accuracies(self) -> dict[str, float]:
         """The headline numbers: A->B, B->A, their mean, and the two floors' means."""
@@ -553,6 +581,7 @@ class RealismReport:
                 {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(g).items()}
                 for g in self.gaps
             ],  # fmt: skip
+            "feature_groups": self.groups,
             "real_frames": self.real_frames,
             "rendered_frames": self.rendered_frames,
             "features": FEATURE_DOC,
@@ -599,6 +628,17 @@ class RealismReport:
             lines.append(f"{k}. `{g.feature}` ({FEATURE_DOC[g.feature]}): rendered {g.rendered:.4g}"
                          f" {g.position} real [{min(g.real_a, g.real_b):.4g}, "
                          f"{max(g.real_a, g.real_b):.4g}], gap {g.gap:.2f} sd")  # fmt: skip
+        if self.groups:
+            lines += [
+                "",
+                "## Feature groups (mean of A->B and B->A, same split)",
+                "",
+                "| group | features | alone | without it |",
+                "|---|---|---|---|",
+            ]
+            for name, sc in self.groups.items():
+                lines.append(f"| {name} | {len(FEATURE_GROUPS[name])} | {sc['alone']:.3f} | "
+                             f"{sc['without']:.3f} |")  # fmt: skip
         lines += ["", "![rendered and real patches](realism.jpg)", ""]
         return "\n".join(lines)
 
@@ -687,6 +727,7 @@ def measure(
         real_vs_rendered=[r.summary() for r in rvr],
         floor={k: [r.summary() for r in v] for k, v in floor.items()},
         gaps=feature_gaps(table),
+        groups=group_ablation(table, seed),
     )
     return report, table, frames
 
@@ -705,8 +746,8 @@ def run_realism(datasets: Sequence[str | Path], out: str | Path, *, patch: int =
                                   progress=progress)  # fmt: skip
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "realism.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
-    (out / "realism.md").write_text(report.to_markdown())
+    write_atomic(out / "realism.json", (json.dumps(report.to_json(), indent=2) + "\n").encode())
+    write_atomic(out / "realism.md", report.to_markdown().encode())
     viz.save_png(out / "realism.jpg", patch_figure(table, imgs, seed=seed))
     return report
 

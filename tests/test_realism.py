@@ -268,12 +268,14 @@ def test_cli_writes_the_three_files(tiny_dataset: Path, tmp_path: Path,
     assert "balanced accuracy" in capsys.readouterr().out
     report = json.loads((out / "realism.json").read_text())
     assert set(report["accuracy"]) == {"A->B", "B->A", "mean", "floor_halves", "floor_frames"}
+    assert set(report["feature_groups"]) == set(realism.FEATURE_GROUPS)
+    assert all(set(g) == {"alone", "without"} for g in report["feature_groups"].values())
     assert all(0.0 <= v <= 1.0 for v in report["accuracy"].values())
     assert len(report["gaps"]) == len(realism.FEATURES)
     assert report["config"]["rendered_frames"] == 2 and report["config"]["seed"] == 3
     assert set(report["real_frames"]) == {"real:00000509", "real:00004614"}
     md = (out / "realism.md").read_text()
-    assert "A->B" in md and "floor" in md and "`psd_slope_high`" in md
+    assert "A->B" in md and "floor" in md and "`psd_slope_high`" in md and "Feature groups" in md
     fig = cv2.imread(str(out / "realism.jpg"), cv2.IMREAD_UNCHANGED)
     assert fig is not None and fig.ndim == 2
     assert (out / "realism.jpg").stat().st_size < 300_000
@@ -313,3 +315,28 @@ def test_real_frames_against_a_tiny_dataset(tiny_dataset: Path, tmp_path: Path) 
         s = realism.frame_statistics(img)
         assert s.grey == reference.grey_statistics(img)
         assert s.features["psd_slope_high"] < s.features["psd_slope_low"] < 0, name
+
+
+def test_feature_groups_partition_the_features() -> None:
+    listed = [f for feats in realism.FEATURE_GROUPS.values() for f in feats]
+    assert sorted(listed) == sorted(realism.FEATURES)  # each feature in exactly one group
+
+
+def test_group_ablation_finds_the_one_group_that_differs() -> None:
+    # real and rendered patches drawn from one distribution, except that the rendered
+    # blob densities are shifted far: only the blob group can tell them apart
+    t = _table()
+    rng = np.random.default_rng(4)
+    t.features[:] = rng.normal(0.0, 1.0, t.features.shape)
+    blobs = np.isin(np.array(realism.FEATURES), realism.FEATURE_GROUPS["blobs"])
+    t.features[np.ix_(~t.real, blobs)] += 4.0
+    groups = realism.group_ablation(t, seed=2)
+    assert set(groups) == set(realism.FEATURE_GROUPS)
+    assert groups["blobs"]["alone"] > 0.95
+    assert groups["blobs"]["without"] == pytest.approx(0.5, abs=0.2)
+    for name in ("histogram", "gradients", "spectrum"):
+        assert groups[name]["alone"] == pytest.approx(0.5, abs=0.2)
+        assert groups[name]["without"] > 0.95
+    # the same split as the headline classifier: all features together match real_vs_rendered
+    full = np.mean([r.balanced_accuracy for r in realism.real_vs_rendered(t, seed=2)])
+    assert full > 0.95

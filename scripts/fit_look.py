@@ -52,7 +52,10 @@ VARIANTS = {  # overrides of the look's relief (hd_gym.looks.OCAMS_MICRO)
     "speckled-fines": {"fines_albedo_power": 0.5},
     "dense": {"coverage": 3.0},
     "sparse": {"coverage": 0.7},
-    "contrasty-clasts": {"albedo_sigma": 0.6},
+    # ocams-1's clast spread: the look_fit results were fitted over that base, where
+    # "contrasty-clasts" (albedo_sigma 0.6) won and became the base, so the grid now
+    # compares the base with the spread it replaced rather than with itself
+    "ocams-1-clasts": {"albedo_sigma": 0.35},
     "dark-floor": {"floor_albedo": 0.5},
 }
 TIE = 0.005  # clf_A differences below this are ties (a few hundred test patches per side)
@@ -121,7 +124,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--variants", nargs="+", default=["chosen", "smooth-rock", "speckled-fines",
-                    "dense", "contrasty-clasts", "dark-floor"],
+                    "dense", "ocams-1-clasts", "dark-floor"],
                     choices=list(VARIANTS))  # fmt: skip
     args = ap.parse_args()
     out = Path(args.out)

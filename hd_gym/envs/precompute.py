@@ -72,6 +72,7 @@ from tqdm import tqdm
 from hd_gym.envs import truth
 from hd_gym.envs.observation import lattice_observation
 from hd_gym.files import json_bytes, npz_aligned_bytes, write_atomic
+from hd_gym.looks import look_version_entry
 
 __all__ = [
     "ARRAYS_FILE",
@@ -284,8 +285,6 @@ class ReplayConfig:
         d["entropy_threshold"] = float(entropy_threshold)
         d["terrain_version"] = _terrain_version()
         d["hazard_params"] = self.hazard_params()
-        from hd_gym.looks import look_version_entry
-
         d.update(look_version_entry(self.look))  # legacy stores keep the settings they had
         return d
 

@@ -46,6 +46,7 @@ from hd_gym.envs.precompute import (
 )
 from hd_gym.envs.source import EpisodeScene, View
 from hd_gym.files import npz_layout
+from hd_gym.looks import LOOK_VERSIONS, stale_look_version
 
 __all__ = ["LN2", "ReplaySource", "ReplayWarning"]
 
@@ -244,7 +245,6 @@ class ReplaySource:
         if cfg.reach_m > reach + 1e-9:
             bad.append(f"start_jitter_m + divert_budget_m = {cfg.reach_m} m in the config but "
                        f"the store covers {reach} m")  # fmt: skip
-        from hd_gym.looks import LOOK_VERSIONS, stale_look_version
         from hd_gym.terrain import TERRAIN_VERSION
 
         was = stale_look_version(cfg.look, stored)

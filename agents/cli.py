@@ -265,7 +265,7 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("--agents", default="random,nadir,greedy,greedy-uncertainty,oracle",
                    help="comma-separated: random, nadir, greedy, greedy-uncertainty, "
                    "greedy-mean, expected-safety, lcb, oracle, ppo:PATH, "
-                   "maskable-ppo:PATH")  # fmt: skip
+                   "maskable-ppo:PATH, rllib-ppo:PATH, fitted:PATH")  # fmt: skip
     p.add_argument(
         "--split",
         default="test",

@@ -6,7 +6,9 @@ the touchdown dispersion), ``lcb`` (the same on a lower confidence bound of P(sa
 ``oracle``, ``ppo:PATH`` and
 ``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model; ``maskable-ppo:default``
 is the shipped policy, :func:`default_policy_path`) and ``rllib-ppo:PATH`` (a ``.pt`` written by
-:func:`agents.rllib.train_rllib`; loading it needs only torch). Every agent has
+:func:`agents.rllib.train_rllib`; loading it needs only torch) and ``fitted:PATH`` (a target
+scorer fitted to the truth's expected safety, :mod:`agents.fitted`; ``fitted:default`` is the
+shipped one). Every agent has
 ``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
 and ``bind(env)``.
 """
@@ -46,7 +48,7 @@ AGENT_NAMES = ("random", "nadir", "greedy", "greedy-uncertainty", "greedy-mean",
 #: checkpoint (scripts/tune_selectors.py, docs/results/selector_tuning.md)
 EXPECTED_SAFETY_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0}
 LCB_KW: dict[str, float] = {"divert_weight": 0.02, "sigma_scale": 1.0, "lower_bound": 0.5}
-MODEL_PREFIXES = ("ppo", "maskable-ppo", "rllib-ppo")
+MODEL_PREFIXES = ("ppo", "maskable-ppo", "rllib-ppo", "fitted")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
@@ -261,6 +263,12 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent | T
     agent: Selector | SB3Agent | TorchPolicyAgent
     if path and prefix == "rllib-ppo":
         agent = TorchPolicyAgent.load(path.strip(), **kw)
+    elif path and prefix == "fitted":
+        from agents.fitted import FittedSelector  # torch only when asked for
+
+        p = path.strip()
+        agent = FittedSelector.load(WEIGHTS_DIR / "fitted_default.pt" if p == "default" else p,
+                                    **kw)  # fmt: skip
     elif path and prefix in MODEL_PREFIXES:
         if path.strip().lower() == "default":
             path = str(default_policy_path(prefix))
@@ -285,7 +293,7 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent | T
     else:
         raise ValueError(
             f"unknown agent {name!r}; choose one of {', '.join(AGENT_NAMES)}, ppo:PATH, "
-            "maskable-ppo:PATH, rllib-ppo:PATH"
+            "maskable-ppo:PATH, rllib-ppo:PATH, fitted:PATH"
         )
     if env is not None:
         agent.bind(env)
@@ -301,8 +309,8 @@ def parse_agent_list(text: str) -> list[str]:
         prefix, sep, path = n.partition(":")
         if sep:
             if prefix.lower() not in MODEL_PREFIXES or not path:
-                raise ValueError(f"bad agent {n!r}: use ppo:PATH, maskable-ppo:PATH or "
-                                 "rllib-ppo:PATH")  # fmt: skip
+                raise ValueError(f"bad agent {n!r}: use ppo:PATH, maskable-ppo:PATH, "
+                                 "rllib-ppo:PATH or fitted:PATH")  # fmt: skip
         elif n.lower() not in AGENT_NAMES:
             raise ValueError(f"unknown agent {n!r}; choose from {', '.join(AGENT_NAMES)}")
     return names

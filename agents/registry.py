@@ -7,8 +7,7 @@ the touchdown dispersion), ``lcb`` (the same on a lower confidence bound of P(sa
 ``maskable-ppo:PATH`` (a saved Stable-Baselines3 / sb3-contrib model; ``maskable-ppo:default``
 is the shipped policy, :func:`default_policy_path`) and ``rllib-ppo:PATH`` (a ``.pt`` written by
 :func:`agents.rllib.train_rllib`; loading it needs only torch) and ``fitted:PATH`` (a target
-scorer fitted to the truth's expected safety, :mod:`agents.fitted`; ``fitted:default`` is the
-shipped one). Every agent has
+scorer fitted to the truth's expected safety, :mod:`agents.fitted`). Every agent has
 ``predict(observation, state=None, episode_start=None, deterministic=True, action_masks=None)``
 and ``bind(env)``.
 """
@@ -266,9 +265,7 @@ def make_agent(name: str, env: Any = None, **kw: Any) -> Selector | SB3Agent | T
     elif path and prefix == "fitted":
         from agents.fitted import FittedSelector  # torch only when asked for
 
-        p = path.strip()
-        agent = FittedSelector.load(WEIGHTS_DIR / "fitted_default.pt" if p == "default" else p,
-                                    **kw)  # fmt: skip
+        agent = FittedSelector.load(path.strip(), **kw)
     elif path and prefix in MODEL_PREFIXES:
         if path.strip().lower() == "default":
             path = str(default_policy_path(prefix))

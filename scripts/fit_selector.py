@@ -3,8 +3,8 @@
 ``fit``: views of the train store (lcb with random moves before the last decision, every
 action labelled with its expected safety under the dispersion), the epoch chosen on views of
 the validation store by the mean expected safety of the chosen cells; curves, log and the
-scorer written to ``--out``; ``--ship`` copies it to ``agents/weights/fitted_default.pt``
-with its provenance. Fly it with ``bennu-hd benchmark --agents fitted:PATH,...``.
+scorer written to ``--out`` with its provenance (none is shipped: docs/agents.md). Fly it
+with ``bennu-hd benchmark --agents fitted:PATH,...``.
 
 ``crossfit``: a reference, not an agent of the protocol. The test store's scenes are split
 in two folds; a scorer fitted on one fold's views (its epoch chosen on a third of that
@@ -25,6 +25,7 @@ import hashlib
 import json
 import subprocess
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -37,9 +38,10 @@ from agents.fitted import (
     ViewSet,
     collect_views,
     fit_scorer,
+    load_scorer,
     save_scorer,
 )
-from agents.registry import WEIGHTS_DIR, make_bennu_env
+from agents.registry import make_bennu_env
 from hd_gym.files import write_atomic
 from hd_gym.protocol import get_split
 
@@ -90,30 +92,31 @@ def views_of(store: Path, split: str, cache: Path, *, episodes: int, seed: int,
 
 def write_log(log: FitLog, out: Path) -> None:
     """``fit_log.csv`` and ``fit_curves.png`` (KL divergence and validation chosen value)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from perception.curves import _encode, _line_panel, _Series
 
     keys = list(log.epochs[0])
     with open(out / "fit_log.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(log.epochs)
-    ep = [r["epoch"] for r in log.epochs]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot(ep, [r["train_loss"] for r in log.epochs], label="training")
-    ax[0].plot(ep, [r["val_loss"] for r in log.epochs], label="validation")
-    ax[0].set(xlabel="epoch (0: unfitted = lcb)", ylabel="KL to the expected safety")
-    ax[0].legend()
-    ax[1].plot(ep, [r["val_value_last"] for r in log.epochs], label="last decision")
-    ax[1].plot(ep, [r["val_value_all"] for r in log.epochs], label="every decision")
-    ax[1].axvline(log.best_epoch, color="grey", ls=":", label=f"chosen ({log.best_epoch})")
-    ax[1].set(xlabel="epoch", ylabel="validation: expected safety of the chosen cell")
-    ax[1].legend()
-    fig.tight_layout()
-    fig.savefig(out / "fit_curves.png", dpi=90)
-    plt.close(fig)
+    ep = np.array([r["epoch"] for r in log.epochs], float)
+
+    def col(k: str) -> np.ndarray:
+        return np.array([r[k] for r in log.epochs], float)
+
+    blue, orange, grey = (31, 119, 180), (255, 127, 14), (90, 90, 90)
+    img = np.full((340, 980, 3), 255, np.uint8)
+    _line_panel(img, (0, 0, 490, 340), [_Series(ep, col("train_loss"), blue),
+                                         _Series(ep, col("val_loss"), orange, dashed=True)],
+                title="KL to the expected safety: training, validation (dashed)",
+                xlabel="epoch (0: unfitted = lcb)", ylabel="KL")  # fmt: skip
+    best = int(np.argmax(np.where(np.isfinite(col("val_value_last")), col("val_value_last"),
+                                  -np.inf)))  # fmt: skip
+    _line_panel(img, (490, 0, 490, 340), [_Series(ep, col("val_value_last"), blue, dot=best),
+                                           _Series(ep, col("val_value_all"), grey, dashed=True)],
+                title="validation: expected safety of the chosen cell",
+                xlabel="epoch (dot: chosen)", ylabel="last; every decision (dashed)")  # fmt: skip
+    write_atomic(out / "fit_curves.png", _encode(img, out / "fit_curves.png"))
 
 
 def cmd_fit(args: argparse.Namespace) -> None:
@@ -143,9 +146,6 @@ def cmd_fit(args: argparse.Namespace) -> None:
     save_scorer(net, args.out / "scorer.pt", prov)
     write_atomic(args.out / "provenance.json", (json.dumps(prov, indent=2) + "\n").encode())
     print(json.dumps(prov["fit"], indent=2))
-    if args.ship:
-        save_scorer(net, WEIGHTS_DIR / "fitted_default.pt", prov)
-        print(f"shipped {WEIGHTS_DIR / 'fitted_default.pt'}")
 
 
 class CrossFitSelector(FittedSelector):
@@ -180,13 +180,19 @@ def cmd_crossfit(args: argparse.Namespace) -> None:
                       episodes=args.episodes, seed=100_000 + fold, rows=fit_rows)  # fmt: skip
         va = views_of(args.test_dir, "test", args.out / f"fold{fold}_choose.npz",
                       episodes=args.episodes, seed=200_000 + fold, rows=inner)  # fmt: skip
+        sub = args.out / f"fold{fold}"
+        sub.mkdir(exist_ok=True)
+        done = sub / "scorer.pt"
+        if done.is_file() and (sub / "fit_log.json").is_file():  # resume: fitted already
+            nets[fold] = load_scorer(done)[0]
+            logs[fold] = FitLog(**json.loads((sub / "fit_log.json").read_text()))
+            continue
         nets[fold], logs[fold] = fit_scorer(tr, va, epochs=args.epochs, lr=args.lr,
                                             width=args.width, seed=args.seed,
                                             batch=args.batch)  # fmt: skip
-        sub = args.out / f"fold{fold}"
-        sub.mkdir(exist_ok=True)
+        save_scorer(nets[fold], done, {"fold": fold, "fitted_on": "test scenes"})
+        write_atomic(sub / "fit_log.json", json.dumps(asdict(logs[fold])).encode())
         write_log(logs[fold], sub)
-        save_scorer(nets[fold], sub / "scorer.pt", {"fold": fold, "fitted_on": "test scenes"})
     agents: dict[str, Any] = {"fitted-crossfit": CrossFitSelector(nets, fold_of)}
     from agents.registry import make_agent
 
@@ -293,7 +299,6 @@ def main() -> None:
         if name == "fit":
             p.add_argument("--train-dir", type=Path, required=True)
             p.add_argument("--val-dir", type=Path, required=True)
-            p.add_argument("--ship", action="store_true")
         else:
             p.add_argument("--test-dir", type=Path, required=True)
             p.add_argument("--episodes-per-scene", type=int, default=5)

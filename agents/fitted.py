@@ -41,13 +41,14 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from agents.registry import LCB_KW
 from agents.selectors import (
+    ExpectedSafetySelector,
     Selector,
     _decode_entropy_nats,
     _decode_epistemic_nats,
     _decode_prob,
     cell_centres_px,
-    mc_spread,
     state_value,
 )
 
@@ -71,6 +72,7 @@ CHANNELS = ("prob_safe", "entropy", "epistemic", "image", "lcb", "expected_safet
             "radius", "gsd", "steps_left", "budget_left", "sun_incidence")  # fmt: skip
 LCB_CHANNEL = CHANNELS.index("lcb")
 _EPS = 1e-6
+DIVERT_WEIGHT = LCB_KW["divert_weight"]  # the same penalty as lcb's
 
 
 def _blur(p: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -79,12 +81,12 @@ def _blur(p: np.ndarray, sigma_px: float) -> np.ndarray:
 
 
 def input_maps(obs: Mapping[str, np.ndarray], *, image_size: int, nav_sigma_m: float,
-               lower_bound: float = 0.5) -> np.ndarray:  # fmt: skip
+               lower_bound: float = LCB_KW["lower_bound"]) -> np.ndarray:  # fmt: skip
     """The scorer's input ``(len(CHANNELS), Q, Q)`` float32 for one observation.
 
     The observation's maps on [0, 1] (entropy and mutual information over ln 2), P(safe) and
-    its lower confidence bound (``lower_bound`` MC standard deviations) blurred by the touchdown
-    dispersion as :class:`agents.selectors.ExpectedSafetySelector` does, the distance from the
+    its lower confidence bound (``lower_bound`` MC standard deviations; lcb's map) blurred by
+    the touchdown dispersion with lcb's settings (``agents.registry.LCB_KW``), the distance from the
     view centre (metres / 10), and the state's GSD (/ 0.1 m), decisions left (/ 3), divert
     budget left (/ 10 m) and sun incidence (/ 90 deg) as constant planes.
     """
@@ -94,10 +96,9 @@ def input_maps(obs: Mapping[str, np.ndarray], *, image_size: int, nav_sigma_m: f
     mi = _decode_epistemic_nats(obs)
     img = np.asarray(obs["image"], np.float32).reshape(q, q) / 255.0
     st = obs["state"]
-    gsd = float(state_value(st, "gsd_m"))
-    pix_m = gsd * image_size / q
-    sigma_px = nav_sigma_m / max(pix_m, 1e-9)
-    lcb = np.clip(p - lower_bound * mc_spread(p, mi), 0.0, 1.0).astype(np.float32)
+    pix_m = float(state_value(st, "gsd_m")) * image_size / q
+    sigma_px = LCB_KW["sigma_scale"] * nav_sigma_m / max(pix_m, 1e-9)
+    lcb = ExpectedSafetySelector(lower_bound=lower_bound).safety_map(obs)
     yy, xx = np.mgrid[0:q, 0:q].astype(np.float32)
     mid = (q - 1) / 2.0
     radius = np.hypot(yy - mid, xx - mid) * pix_m / 10.0
@@ -251,7 +252,7 @@ def _choose(score: np.ndarray, views: ViewSet, divert_weight: float) -> np.ndarr
     return np.argmax(s, axis=1)
 
 
-def chosen_value(score: np.ndarray, views: ViewSet, divert_weight: float = 0.02,
+def chosen_value(score: np.ndarray, views: ViewSet, divert_weight: float = DIVERT_WEIGHT,
                  last_only: bool = True) -> float:  # fmt: skip
     """Mean expected safety of each view's chosen cell (only the last decisions' views when
     ``last_only``): how good a score's choices are, without touchdown noise."""
@@ -297,7 +298,7 @@ def _loss(net: ScorerNet, views: ViewSet, idx: np.ndarray, grid_size: int,
 
 def fit_scorer(train: ViewSet, val: ViewSet, *, epochs: int = 30, lr: float = 1e-3,
                weight_decay: float = 1e-4, batch: int = 64, width: int = 16, seed: int = 0,
-               grid_size: int = 16, image_size: int = 256, divert_weight: float = 0.02,
+               grid_size: int = 16, image_size: int = 256, divert_weight: float = DIVERT_WEIGHT,
                progress: bool = True) -> tuple[ScorerNet, FitLog]:  # fmt: skip
     """Fit a :class:`ScorerNet` on ``train``; return the epoch (0 = unfitted, lcb's ranking)
     with the highest :func:`chosen_value` on ``val`` and the log."""
@@ -343,7 +344,7 @@ def fit_scorer(train: ViewSet, val: ViewSet, *, epochs: int = 30, lr: float = 1e
 
 
 def save_scorer(net: ScorerNet, path: str | Path, provenance: Mapping[str, Any] | None = None,
-                divert_weight: float = 0.02) -> None:  # fmt: skip
+                divert_weight: float = DIVERT_WEIGHT) -> None:  # fmt: skip
     """Write the scorer atomically (``torch.save`` of plain types)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -381,7 +382,7 @@ def load_scorer(path: str | Path) -> tuple[ScorerNet, dict[str, Any]]:
 class FittedSelector(Selector):
     """The cell of highest fitted expected safety, minus ``divert_weight`` per metre."""
 
-    def __init__(self, net: ScorerNet, divert_weight: float = 0.02, **kw: Any) -> None:
+    def __init__(self, net: ScorerNet, divert_weight: float = DIVERT_WEIGHT, **kw: Any) -> None:
         super().__init__(divert_weight=divert_weight, **kw)
         self.net = net.eval()
         self.name = "fitted"
@@ -390,7 +391,7 @@ class FittedSelector(Selector):
     def load(cls, path: str | Path, **kw: Any) -> FittedSelector:
         """The selector of a file written by :func:`save_scorer`."""
         net, info = load_scorer(path)
-        kw.setdefault("divert_weight", float(info.get("divert_weight", 0.02)))
+        kw.setdefault("divert_weight", float(info.get("divert_weight", DIVERT_WEIGHT)))
         return cls(net, **kw)
 
     def scores(self, obs: Mapping[str, np.ndarray], index: int = 0) -> np.ndarray:

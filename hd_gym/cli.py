@@ -254,6 +254,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not train_dirs or not val_dirs:
         raise ValueError("give training data (--train or --train-sites) and validation data "
                          "(--val or --val-site)")  # fmt: skip
+    condition = tuple(c.strip() for c in (args.condition or "").split(",") if c.strip())
     cfg = TrainConfig(train_dirs=tuple(train_dirs), val_dirs=tuple(val_dirs), epochs=args.epochs,
                       batch_size=args.batch_size, lr=args.lr, optimizer=args.optimizer,
                       seed=args.seed, augment=not args.no_augment, device=args.device,
@@ -261,7 +262,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       mc_samples=args.mc_samples, label_mode=args.label_mode,
                       loss_resolution=args.loss_resolution, dropout=args.dropout,
                       channels_last=args.channels_last, head=args.head,
-                      select=args.select)  # fmt: skip
+                      select=args.select,
+                      condition=condition)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -398,6 +400,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("official", "hires"),
         default="official",
         help="BICNet topology: the paper's (1/8 logits) or the 1/4-resolution head",
+    )
+    p.add_argument(
+        "--condition",
+        default=None,
+        metavar="NAMES",
+        help="comma-separated per-frame scalars fed as input planes after the image "
+        "(gsd: the frame's metres per pixel; perception.condition)",
     )
     p.add_argument(
         "--select",

@@ -216,6 +216,7 @@ class BICNet(nn.Module):
         in_channels: int = 1,
         dropout: float = 0.5,
         head: str = "official",
+        condition: Sequence[str] = (),
     ) -> None:
         """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
 
@@ -223,16 +224,24 @@ class BICNet(nn.Module):
         ``"hires"``: beyond the paper, the 1/8 features are fused with the 1/4-resolution high
         branch (after its dropout site) by a learned upsampling, so the logits live on the 1/4
         grid; the same 7 dropout sites, MC dropout unchanged.
+        ``condition``: the names of the per-frame scalars that fill the last
+        ``len(condition)`` input channels as constant planes (:mod:`perception.condition`);
+        recorded so that every user of a checkpoint knows what to pass.
         """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
             raise ValueError("num_classes and in_channels must be positive")
+        condition = tuple(str(c) for c in condition)
+        if len(condition) >= in_channels:
+            raise ValueError(f"{len(condition)} condition plane(s) {condition!r} leave no image "
+                             f"channel among in_channels={in_channels}")  # fmt: skip
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
         self.num_classes = num_classes
         self.in_channels = in_channels
         self.dropout_p = dropout
         self.head = head
+        self.condition = condition
         self._mc = False
 
         # medium branch (1/2 input): stem + pool -> 1/8, res2, res3_1 -> 1/16

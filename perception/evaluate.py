@@ -37,6 +37,7 @@ from hd_gym.dataset import MODES, Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import BICNet
 from perception.calibration import PrecisionCoverage, precision_coverage, precision_coverage_png
+from perception.condition import model_input
 from perception.mc import LN2, mc_predict, screen
 from perception.metrics import (
     IGNORE_LABEL,
@@ -292,7 +293,8 @@ def evaluate(
     for k in tqdm(range(n), desc=f"evaluate {ds.root.name}", unit="frame", disable=not progress):
         f = ds[k]
         label = f.labels[mode]
-        res = mc_predict(model, f.image, samples=samples, seed=seed + k)
+        res = mc_predict(model, model_input(model, f.image, f.metadata), samples=samples,
+                         seed=seed + k)  # fmt: skip
         pred, screened = screen(res.prob_safe, res.entropy, threshold)
         plain = res.prob_safe > 0.5
         no_shadow = np.where(f.shadow, np.uint8(IGNORE_LABEL), label)

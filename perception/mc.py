@@ -59,6 +59,12 @@ def _as_batch(model: BICNet, image: np.ndarray | Tensor) -> tuple[Tensor, bool]:
     must lie in [0, 1].
     """
     c = model.in_channels
+    names = tuple(getattr(model, "condition", ()) or ())
+    if names and np.ndim(image) == 2:
+        raise ValueError(
+            f"this BICNet is conditioned on {', '.join(names)} ({c} input channels): pass "
+            "perception.condition.model_input(model, image, frame_metadata)"
+        )
     if isinstance(image, np.ndarray):
         shape = tuple(image.shape)
         if image.dtype == np.uint8:

@@ -43,6 +43,7 @@ from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss
+from perception.condition import check_condition, condition_values, conditioned
 from perception.curves import LOG_COLUMNS
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, SafetyCounts
@@ -91,7 +92,9 @@ class TrainConfig:
     (faster convolutions on CPU; ``bench/bench_train.py``). ``head``: the BICNet topology
     (``"official"`` or the higher-resolution ``"hires"``; :class:`perception.bicnet.BICNet`).
     ``select``: the validation score that picks ``best.pt`` (``"miou"`` of argmax, ``"auroc"``
-    of P(safe), or ``"loss"``, the validation cross entropy).
+    of P(safe), or ``"loss"``, the validation cross entropy). ``condition``: per-frame scalars
+    given to the network as constant input planes after the image (``("gsd",)``: the frame's
+    ground sample distance; :mod:`perception.condition`), applied after the augmentation.
     """
 
     train_dirs: tuple[str, ...]
@@ -118,8 +121,10 @@ class TrainConfig:
     channels_last: bool = False
     head: str = "official"
     select: str = "miou"
+    condition: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "condition", check_condition(self.condition))
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
         if self.select not in SELECT_METRICS:
@@ -175,6 +180,7 @@ class TrainConfig:
         d = asdict(self)
         d["train_dirs"] = list(self.train_dirs)
         d["val_dirs"] = list(self.val_dirs)
+        d["condition"] = list(self.condition)
         return d
 
     @classmethod
@@ -320,12 +326,55 @@ def _manifest_hashes(datasets: Sequence[Dataset]) -> dict[str, str]:
 # --------------------------------------------------------------------------- checkpoints
 
 
+def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
+    """(len(ds), len(names)) encoded condition values of every frame of ``ds``, read from its
+    manifest's frame list (or each frame's JSON where the manifest lacks one)."""
+    names = check_condition(names)
+    rows = np.zeros((len(ds), len(names)), np.float32)
+    if not names:
+        return rows
+    listed = {int(f["index"]): f for f in ds.manifest.get("frames") or [] if "index" in f}
+    for k in range(len(ds)):
+        meta = listed.get(k)
+        if meta is None or any(n == "gsd" and "gsd_m" not in meta for n in names):
+            meta = ds[k].metadata
+        rows[k] = condition_values(names, meta)
+    return rows
+
+
+class _Conditioned(torch.utils.data.Dataset):
+    """A dataset's (image, label) tensors with each frame's condition values as a third item."""
+
+    def __init__(self, ds: Dataset, names: Sequence[str], mode: str | None) -> None:
+        self.frames = ds.as_torch(mode=mode)
+        self.values = torch.from_numpy(frame_conditions(ds, names))
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor]:
+        img, lab = self.frames[index]
+        return img, lab, self.values[index]
+
+
+def _torch_data(ds: Dataset, cfg: TrainConfig) -> Any:
+    """The torch dataset training and validation read: (image, label[, conditions])."""
+    if cfg.condition:
+        return _Conditioned(ds, cfg.condition, cfg.label_mode)
+    return ds.as_torch(mode=cfg.label_mode)
+
+
+def _split(batch: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
+    return batch[0], batch[1], (batch[2] if len(batch) > 2 else None)
+
+
 def _arch(model: BICNet) -> dict[str, Any]:
     return {
         "num_classes": model.num_classes,
         "in_channels": model.in_channels,
         "dropout": model.dropout_p,
         "head": model.head,
+        **({"condition": list(model.condition)} if model.condition else {}),
     }
 
 
@@ -402,7 +451,10 @@ def load_checkpoint(
     """
     p = Path(path)
     ckpt = _read_checkpoint(p)
-    arch = ckpt["arch"]
+    arch = dict(ckpt["arch"])
+    condition = (ckpt.get("config") or {}).get("condition")
+    if "condition" not in arch and condition:  # written before the arch recorded it
+        arch["condition"] = list(condition)
     try:
         model = BICNet(**arch)
     except TypeError as exc:
@@ -445,7 +497,7 @@ def _poly(total: int, power: float) -> Callable[[int], float]:
 
 def _batches(
     data: ConcatDataset, order: list[int], batch: int, workers: int
-) -> Iterator[tuple[Tensor, Tensor]]:
+) -> Iterator[list[Tensor]]:
     loader = DataLoader(data, batch_size=batch, sampler=order, num_workers=workers, drop_last=True)
     yield from loader
 
@@ -458,6 +510,7 @@ def _validate(
     dev: torch.device,
     workers: int,
     mode: str | None = None,
+    cfg: TrainConfig | None = None,
 ) -> dict[str, float]:
     model.eval()
     counts = SafetyCounts()
@@ -465,8 +518,12 @@ def _validate(
     bins = 2048
     hist_pos, hist_neg = np.zeros(bins), np.zeros(bins)
     for ds in val_ds:
-        loader = DataLoader(ds.as_torch(mode=mode), batch_size=batch, num_workers=workers)
-        for img, lab in loader:
+        data = _torch_data(ds, cfg) if cfg is not None else ds.as_torch(mode=mode)
+        loader = DataLoader(data, batch_size=batch, num_workers=workers)
+        for parts in loader:
+            img, lab, cond = _split(parts)
+            if cond is not None:
+                img = conditioned(img, cond)
             img, lab = img.to(dev), lab.to(dev)
             logits = model(img)
             valid = int((lab != IGNORE_LABEL).sum())
@@ -492,7 +549,13 @@ def _validate(
 
 
 def entropy_threshold(
-    model: BICNet, datasets: Sequence[Dataset], *, samples: int, max_images: int, seed: int
+    model: BICNet,
+    datasets: Sequence[Dataset],
+    *,
+    samples: int,
+    max_images: int,
+    seed: int,
+    condition: Sequence[str] = (),
 ) -> float:
     """Mean MC-dropout predictive entropy over (a seeded subsample of) the datasets' images.
 
@@ -507,7 +570,9 @@ def entropy_threshold(
     dev = next(model.parameters()).device
     total, n = 0.0, 0
     for i, (ds, k) in enumerate(index):
-        res = mc_predict(model, ds[k].image, samples=samples, seed=_seed(seed, i, 99), device=dev)
+        frame = ds[k]
+        image = conditioned(frame.image, condition_values(condition, frame.metadata))
+        res = mc_predict(model, image, samples=samples, seed=_seed(seed, i, 99), device=dev)
         total += float(np.asarray(res.entropy, dtype=np.float64).sum())
         n += res.entropy.size
     return total / n
@@ -558,7 +623,9 @@ def _check_resume(cfg: TrainConfig, ckpt: dict[str, Any], hashes: dict[str, str]
     for key, value in new.items():
         if key in RESUMABLE_CHANGES:
             continue
-        if key not in old and value == _DEFAULTS.get(key, object()):
+        default = _DEFAULTS.get(key, object())
+        stored = list(default) if isinstance(default, tuple) else default  # as to_dict writes
+        if key not in old and value in (default, stored):
             continue  # a field added after the checkpoint was written, at its default
         before = old.get(key)
         if key in ("train_dirs", "val_dirs"):
@@ -633,12 +700,15 @@ def _train(
     stop_after: int | None,
 ) -> Path:
     last_path, best_path = out / "last.pt", out / "best.pt"
-    data = ConcatDataset([d.as_torch(mode=cfg.label_mode) for d in train_ds])
+    data = ConcatDataset([_torch_data(d, cfg) for d in train_ds])
     n_train = len(data)
     batch = min(cfg.batch_size, n_train)
     steps = n_train // batch
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
-    model = BICNet(num_classes=2, in_channels=1, dropout=cfg.dropout, head=cfg.head).to(dev)
+    channels = 1 + len(cfg.condition)
+    model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
+                   condition=cfg.condition)  # fmt: skip
+    model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     optimizer = _optimizer(cfg, model)
@@ -695,11 +765,14 @@ def _train(
                 disable=not progress,
                 leave=False,
             )
-            for img, lab in bar:
+            for parts in bar:
+                img, lab, cond = _split(parts)
                 img, lab = augment_batch(
                     img, lab, aug, crop_size=cfg.crop_size, brightness=cfg.brightness,
                     gamma=cfg.gamma, geometric=cfg.augment,
                 )  # fmt: skip
+                if cond is not None:  # constant planes: after the photometric jitter
+                    img = conditioned(img, cond)
                 img, lab = img.to(dev, non_blocking=True), lab.to(dev, non_blocking=True)
                 if cfg.channels_last:
                     img = img.contiguous(memory_format=torch.channels_last)
@@ -714,7 +787,7 @@ def _train(
             bar.close()
             train_time = time.perf_counter() - t0
             row: dict[str, float] = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen, 1)}
-            row.update(_validate(model, val_ds, batch, dev, cfg.num_workers, cfg.label_mode))
+            row.update(_validate(model, val_ds, batch, dev, cfg.num_workers, cfg.label_mode, cfg))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0
             row["images_per_s"] = seen / train_time if train_time > 0 else math.nan
@@ -752,6 +825,7 @@ def validation_temperature(
     seed: int,
     mode: str | None = None,
     pixels_per_frame: int = 4096,
+    condition: Sequence[str] = (),
 ) -> float:
     """Temperature of the MC-mean P(safe) fitted on the validation datasets
     (:func:`perception.calibration.fit_temperature`; a seeded subsample of each frame's
@@ -762,8 +836,10 @@ def validation_temperature(
     rng = np.random.default_rng(_seed(seed, 0, _STREAM_THRESHOLD + 1))
     probs, labels = [], []
     for j, ds in enumerate(datasets):
+        values = frame_conditions(ds, condition)
         for k in range(len(ds)):
             img, lab = ds.image_and_label(k, mode)
+            img = conditioned(img, values[k])
             res = mc_predict(model, img, samples=samples, seed=_seed(seed, 1000 * j + k, 98),
                              device=dev)  # fmt: skip
             idx = np.flatnonzero(lab.ravel() != IGNORE_LABEL)
@@ -800,10 +876,15 @@ def _finish(
             if "entropy_threshold" in todo:
                 ckpt["entropy_threshold"] = entropy_threshold(
                     model, train_ds, samples=cfg.mc_samples, max_images=cfg.threshold_images,
-                    seed=cfg.seed,
+                    seed=cfg.seed, condition=cfg.condition,
                 )  # fmt: skip
             if "temperature" in todo:
                 ckpt["temperature"] = validation_temperature(
-                    model, val_ds, samples=cfg.mc_samples, seed=cfg.seed, mode=cfg.label_mode
+                    model,
+                    val_ds,
+                    samples=cfg.mc_samples,
+                    seed=cfg.seed,
+                    mode=cfg.label_mode,
+                    condition=cfg.condition,
                 )
         _save(path, ckpt)

@@ -64,17 +64,28 @@ def cmd_experiments(args: argparse.Namespace) -> int:
 
 
 def real_image_panels(model: Any, threshold: float, images: dict[str, np.ndarray], *,
-                      size: int = 512, samples: int = 8, seed: int = 0) -> np.ndarray:  # fmt: skip
-    """Per real image: image, P(safe), entropy and the screened safety map (green/red)."""
+                      size: int = 512, samples: int = 8, seed: int = 0,
+                      gsd_m: float | None = None) -> np.ndarray:  # fmt: skip
+    """Per real image: image, P(safe), entropy and the screened safety map (green/red).
+
+    ``gsd_m``: the metres per pixel of the resized images, which a model conditioned on the
+    GSD needs (the real frames do not record theirs; ValueError without it).
+    """
     import cv2
 
     from hd_gym import viz
+    from perception.condition import model_input
     from perception.mc import LN2, mc_predict, screen
+
+    if getattr(model, "condition", ()) and gsd_m is None:
+        raise ValueError("this checkpoint is conditioned on the GSD and the real frames do not "
+                         "record theirs: give --gsd METRES (of the resized image)")  # fmt: skip
+    frame = None if gsd_m is None else {"gsd_m": float(gsd_m)}
 
     rows = []
     for name, img in images.items():
         small = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
-        res = mc_predict(model, small, samples=samples, seed=seed)
+        res = mc_predict(model, model_input(model, small, frame), samples=samples, seed=seed)
         pred, screened = screen(res.prob_safe, res.entropy, threshold)
         cells = [
             viz.titled(viz.to_rgb(small), f"{name} (real OCAMS, {img.shape[1]} px -> {size})"),
@@ -100,7 +111,7 @@ def cmd_real_images(args: argparse.Namespace) -> int:
         raise ValueError("no real images found (expected ../shared/data/astrovision/*.png)")
     model, meta = _load(args.checkpoint)
     fig = real_image_panels(model, float(meta["entropy_threshold"]), images, size=args.size,
-                            samples=args.samples, seed=args.seed)  # fmt: skip
+                            samples=args.samples, seed=args.seed, gsd_m=args.gsd)  # fmt: skip
     print(f"wrote {viz.save_png(args.out, fig)}")
     return 0
 
@@ -173,6 +184,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--size", type=int, default=512, help="resize the 1024 px images to this")
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gsd", type=float, default=None, metavar="METRES",
+                   help="metres per pixel of the resized image, for a checkpoint conditioned "
+                   "on the GSD (the real frames do not record it)")  # fmt: skip
     p.set_defaults(func=cmd_real_images)
 
     p = sub.add_parser("ship-checkpoint", help="write a finished run as the packaged default")

@@ -150,7 +150,9 @@ def test_mc_predict_asks_for_the_planes() -> None:
 def data(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("cond_data")
     return {
-        "train": generate_dataset(root / "kingfisher", site="kingfisher", frames=4, seed=1, **SMALL),
+        "train": generate_dataset(
+            root / "nightingale", site="nightingale", frames=4, seed=1, **SMALL
+        ),
         "val": generate_dataset(root / "osprey", site="osprey", frames=2, seed=2, **SMALL),
     }
 
@@ -181,3 +183,42 @@ def test_conditioned_training_checkpoint_evaluation_and_resume(data, tmp_path) -
     other = TrainConfig(**{**cfg.to_dict(), "condition": (), "epochs": 2})
     with pytest.raises(ValueError, match="condition"):
         train(other, run, resume=True, progress=False)
+
+
+def test_the_env_and_the_store_give_a_conditioned_model_the_views_gsd() -> None:
+    # the replay store's tiled perception and the live env's view both pass the level's GSD:
+    # their P equals mc_predict on the explicitly built planes, and moves with the GSD
+    from hd_gym.envs.live import make_view
+    from hd_gym.envs.precompute import _perceive
+    from hd_gym.render import make_renderer
+    from hd_gym.scene import Scene, Sun
+
+    torch.manual_seed(1)
+    model = BICNet(in_channels=2, dropout=0.1, head="hires", condition=("gsd",)).eval()
+    with torch.no_grad():  # make the plane matter more than a random init does
+        model.stem[0][0].weight[:, 1] *= 50.0
+        model.high1[0].weight[:, 1] *= 50.0
+    img = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    want = mc_predict(model, conditioned(img, [encode_gsd(0.1)]), samples=2, seed=5).prob_safe
+    got = _perceive(model, img, 2, 5, 64, 0.1).prob_safe
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    other = _perceive(model, img, 2, 5, 64, 0.02).prob_safe
+    assert float(np.abs(other - got).max()) > 1e-3
+    scene = Scene.from_site("osprey", 1, extent_m=12.8, resolution_m=0.05)
+    view = make_view(scene, level=0, center_xy=np.zeros(2), gsd_m=0.1, size=64,
+                     camera="samcam", sun=Sun(40.0, 90.0), renderer=make_renderer("pyrender"),
+                     model=model, mc_samples=2, hazard_mode="slope_roughness", seed=3)  # fmt: skip
+    ref = mc_predict(model, conditioned(view.image, [encode_gsd(0.1)]), samples=2, seed=3)
+    np.testing.assert_allclose(view.prob_safe, ref.prob_safe, atol=1e-6)
+
+
+def test_real_image_panels_need_a_gsd_for_a_conditioned_model() -> None:
+    from perception.cli import real_image_panels
+
+    torch.manual_seed(0)
+    model = BICNet(in_channels=2, dropout=0.1, head="hires", condition=("gsd",)).eval()
+    img = (np.random.default_rng(2).random((96, 96)) * 255).astype(np.uint8)
+    with pytest.raises(ValueError, match="--gsd"):
+        real_image_panels(model, 0.3, {"real": img}, size=64, samples=2)
+    fig = real_image_panels(model, 0.3, {"real": img}, size=64, samples=2, gsd_m=0.05)
+    assert fig.ndim == 3 and fig.shape[-1] == 3

@@ -53,6 +53,7 @@ def make_view(
 
     from hd_gym.camera import get_camera, place_camera
     from perception import mc_predict
+    from perception.condition import model_input
 
     center = np.asarray(center_xy, np.float64).reshape(2)
     z, _ = scene.surface_at(center[:1], center[1:])
@@ -67,7 +68,8 @@ def make_view(
     t0 = time.perf_counter()
     frame = renderer.render(scene, cam_model, pose, sun, seed=int(seed), modes=(hazard_mode,))
     t1 = time.perf_counter()
-    mc = mc_predict(model, frame.image, samples=int(mc_samples), seed=int(seed), device=device)
+    image = model_input(model, frame.image, {"gsd_m": float(gsd_m)})  # a GSD-conditioned model
+    mc = mc_predict(model, image, samples=int(mc_samples), seed=int(seed), device=device)
     t2 = time.perf_counter()
     points = np.asarray(frame.points, np.float32)
     return View(

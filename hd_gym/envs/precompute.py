@@ -464,12 +464,16 @@ def _resources(cfg: ReplayConfig) -> tuple[Any, Any]:
     return _WORKER["renderer"], _WORKER["model"]
 
 
-def _perceive(model: Any, image: np.ndarray, samples: int, seed: int, window: int) -> Any:
+def _perceive(model: Any, image: np.ndarray, samples: int, seed: int, window: int,
+              gsd_m: float) -> Any:  # fmt: skip
     """BICNet MC dropout in view-sized tiles on PERCEPTION_THREADS torch threads (the caller's
-    count restored)."""
+    count restored); ``gsd_m`` is the image's, for a model conditioned on it."""
     import torch
 
+    from perception.condition import model_input
     from perception.mc import mc_predict_tiled
+
+    image = model_input(model, image, {"gsd_m": float(gsd_m)})
 
     threads = torch.get_num_threads()
     torch.set_num_threads(PERCEPTION_THREADS)
@@ -512,7 +516,8 @@ def scene_bytes(cfg: ReplayConfig, draw: SceneDraw) -> tuple[str, bytes, bytes]:
         pose = place_camera(cam_m, np.array([0.0, 0.0, z0]), gsd_m=float(gsd))
         frame = renderer.render(scene, cam_m, pose, sun, seed=draw.level_seeds[k],
                                 modes=(cfg.hazard_mode,))  # fmt: skip
-        mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k], cfg.image_size)
+        mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k], cfg.image_size,
+                       float(gsd))  # fmt: skip
         arrays = lattice_arrays(cfg, frame.image, mc.prob_safe, mc.entropy, mc.mutual_info,
                                 frame.label(cfg.hazard_mode), frame.points, frame.depth,
                                 frame.shadow)  # fmt: skip

@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from perception.condition import check_condition
+
 __all__ = [
     "BICNet",
     "MCDropout2d",
@@ -231,7 +233,7 @@ class BICNet(nn.Module):
         super().__init__()
         if num_classes < 1 or in_channels < 1:
             raise ValueError("num_classes and in_channels must be positive")
-        condition = tuple(str(c) for c in condition)
+        condition = check_condition(condition)
         if len(condition) >= in_channels:
             raise ValueError(f"{len(condition)} condition plane(s) {condition!r} leave no image "
                              f"channel among in_channels={in_channels}")  # fmt: skip

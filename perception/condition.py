@@ -67,7 +67,7 @@ def conditioned(image: Any, values: Any) -> Any:
 
     numpy: a uint8 (H, W) image (scaled by 1/255) or a float one in [0, 1] -> float32
     (H, W, 1 + k), the channel-last layout :func:`perception.mc_predict` reads. torch:
-    (N, 1, H, W) images with (N, k) values -> (N, 1 + k, H, W) in the images' memory layout.
+    (N, 1, H, W) images with (N, k) values -> (N, 1 + k, H, W).
     With no values the image is returned unchanged.
     """
     import torch

@@ -335,10 +335,10 @@ def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
         return rows
     listed = {int(f["index"]): f for f in ds.manifest.get("frames") or [] if "index" in f}
     for k in range(len(ds)):
-        meta = listed.get(k)
-        if meta is None or any(n == "gsd" and "gsd_m" not in meta for n in names):
-            meta = ds[k].metadata
-        rows[k] = condition_values(names, meta)
+        try:
+            rows[k] = condition_values(names, listed.get(k, {}))
+        except ValueError:  # not in the manifest's list: the frame's own JSON
+            rows[k] = condition_values(names, ds[k].metadata)
     return rows
 
 
@@ -508,9 +508,7 @@ def _validate(
     val_ds: Sequence[Dataset],
     batch: int,
     dev: torch.device,
-    workers: int,
-    mode: str | None = None,
-    cfg: TrainConfig | None = None,
+    cfg: TrainConfig,
 ) -> dict[str, float]:
     model.eval()
     counts = SafetyCounts()
@@ -518,8 +516,7 @@ def _validate(
     bins = 2048
     hist_pos, hist_neg = np.zeros(bins), np.zeros(bins)
     for ds in val_ds:
-        data = _torch_data(ds, cfg) if cfg is not None else ds.as_torch(mode=mode)
-        loader = DataLoader(data, batch_size=batch, num_workers=workers)
+        loader = DataLoader(_torch_data(ds, cfg), batch_size=batch, num_workers=cfg.num_workers)
         for parts in loader:
             img, lab, cond = _split(parts)
             if cond is not None:
@@ -787,7 +784,7 @@ def _train(
             bar.close()
             train_time = time.perf_counter() - t0
             row: dict[str, float] = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen, 1)}
-            row.update(_validate(model, val_ds, batch, dev, cfg.num_workers, cfg.label_mode, cfg))
+            row.update(_validate(model, val_ds, batch, dev, cfg))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0
             row["images_per_s"] = seen / train_time if train_time > 0 else math.nan

@@ -27,12 +27,7 @@ SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=3)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_gsd_encoding_is_log_linear_clipped_and_checked() -> None:

@@ -24,12 +24,7 @@ from perception.train import TrainConfig, load_checkpoint, train
 SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -20,13 +20,7 @@ SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")  # fast
 FAST = dict(epochs=2, batch_size=2, crop_size=32, mc_samples=2, threshold_images=3, seed=7)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread: two xdist workers with a thread pool each oversubscribe the CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

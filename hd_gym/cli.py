@@ -262,8 +262,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       mc_samples=args.mc_samples, label_mode=args.label_mode,
                       loss_resolution=args.loss_resolution, dropout=args.dropout,
                       channels_last=args.channels_last, head=args.head,
-                      select=args.select,
-                      condition=condition)  # fmt: skip
+                      select=args.select, condition=condition,
+                      aux_depth=args.aux_depth, aux_target=args.aux_target)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -407,6 +407,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAMES",
         help="comma-separated per-frame scalars fed as input planes after the image "
         "(gsd: the frame's metres per pixel; perception.condition)",
+    )
+    p.add_argument(
+        "--aux-depth",
+        type=float,
+        default=0.0,
+        metavar="WEIGHT",
+        help="weight of an auxiliary loss predicting each frame's rendered geometry from the "
+        "image (training only; perception.depth_target); 0: off",
+    )
+    p.add_argument(
+        "--aux-target",
+        choices=("plane", "relief"),
+        default="plane",
+        help="the geometry --aux-depth predicts: depth minus its plane, or the local relief",
     )
     p.add_argument(
         "--select",

@@ -663,6 +663,24 @@ class Dataset:
         suffix = "_label.png" if m == self.mode else f"_label_{m}.png"
         return _read_png(self.path(k, ".png")), _read_png(self.path(k, suffix))
 
+    def depth_and_gsd(self, index: int) -> tuple[np.ndarray, float]:
+        """Frame ``index``'s depth map (float32, NaN = no surface) and GSD in metres per pixel,
+        reading the npz and the manifest's frame list (the frame's JSON where that lacks it)."""
+        k = self._frame(index)
+        npz = self.path(k, ".npz")
+        if not npz.is_file():
+            raise DatasetFrameError(npz, "missing")
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                depth = z["depth"]
+        except Exception as exc:  # noqa: BLE001 - zip/format errors come in many types
+            raise DatasetFrameError(npz, f"unreadable npz ({exc})") from exc
+        listed = self.manifest.get("frames") or []
+        row = listed[k] if k < len(listed) and isinstance(listed[k], dict) else {}
+        if row.get("index") == k and "gsd_m" in row:
+            return depth, float(row["gsd_m"])
+        return depth, float(self[k].metadata["gsd_m"])
+
     def __iter__(self) -> Iterator[StoredFrame]:
         return self.iter()
 

@@ -208,8 +208,9 @@ class BICNet(nn.Module):
     """Bayesian ICNet (see the module docstring for the architecture).
 
     ``forward(x)`` with ``x`` of shape (N, in_channels, H, W), H and W multiples of 32, returns in
-    training mode the tuple ``(out_1/4, aux_1/8, aux_1/16)`` of cascade logits and otherwise the
-    full-resolution logits (N, num_classes, H, W). Class 1 is "safe" by convention.
+    training mode the tuple ``(out_1/4, aux_1/8, aux_1/16)`` of cascade logits (with
+    ``aux_depth``, a fourth item: the geometry prediction on the last features' grid) and
+    otherwise the full-resolution logits (N, num_classes, H, W). Class 1 is "safe" by convention.
     """
 
     def __init__(
@@ -219,6 +220,7 @@ class BICNet(nn.Module):
         dropout: float = 0.5,
         head: str = "official",
         condition: Sequence[str] = (),
+        aux_depth: bool = False,
     ) -> None:
         """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
 
@@ -229,6 +231,9 @@ class BICNet(nn.Module):
         ``condition``: the names of the per-frame scalars that fill the last
         ``len(condition)`` input channels as constant planes (:mod:`perception.condition`);
         recorded so that every user of a checkpoint knows what to pass.
+        ``aux_depth``: a 1x1 head on the last features before the classifier predicts the
+        frame's geometry (:mod:`perception.depth_target`) as a fourth training-mode output;
+        training only, so inference, MC dropout and the logits are unchanged.
         """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
@@ -244,6 +249,7 @@ class BICNet(nn.Module):
         self.dropout_p = dropout
         self.head = head
         self.condition = condition
+        self.aux_depth = bool(aux_depth)
         self._mc = False
 
         # medium branch (1/2 input): stem + pool -> 1/8, res2, res3_1 -> 1/16
@@ -282,6 +288,8 @@ class BICNet(nn.Module):
             self.hires_high = ConvBN(32, 64, 1, relu=False)
             self.hires_conv = ConvBN(64, 64, 3)
             self.hires_cls = nn.Conv2d(64, num_classes, 1)
+        if self.aux_depth:
+            self.depth_head = nn.Conv2d(64 if head == "hires" else 128, 1, 1)
 
         self.dropout_sites: tuple[MCDropout2d, ...] = (
             self.drop_pool,
@@ -334,7 +342,7 @@ class BICNet(nn.Module):
         half = _resize(x, (h // 2, w // 2))
         return PrefixState(stem=self.stem(half), high=self.high2(self.high1(x)), size=(h, w))
 
-    def remainder(self, state: PrefixState) -> Tensor | tuple[Tensor, Tensor, Tensor]:
+    def remainder(self, state: PrefixState) -> Tensor | tuple[Tensor, ...]:
         """Stochastic part, from the first dropout site on each branch to the logits."""
         h, w = state.size
         # medium/low branches
@@ -357,18 +365,22 @@ class BICNet(nn.Module):
             # 1x1 reduction on the 1/8 grid, then upsample (they commute, as below)
             low = _resize(self.hires_low(self.drop_final(f12)), (h // 4, w // 4))
             fused = F.relu(low + self.hires_high(high))
-            out = self.hires_cls(self.hires_conv(fused))  # 1/4
+            feats = self.hires_conv(fused)
+            out = self.hires_cls(feats)  # 1/4
         else:
+            feats = self.drop_final(f12)
             # Dropout2d after the x2 upsample followed by the 1x1 classifier equals both
             # applied before the upsample (a per-channel mask and a per-pixel affine map
             # commute with bilinear resizing, whose weights sum to 1), 4x cheaper: do that.
-            out = _resize(self.classifier(self.drop_final(f12)), (h // 4, w // 4))  # 1/4
+            out = _resize(self.classifier(feats), (h // 4, w // 4))  # 1/4
         if self.training:
             assert aux8 is not None and aux16 is not None
+            if self.aux_depth:
+                return out, aux8, aux16, self.depth_head(feats)
             return out, aux8, aux16
         return _resize(out, (h, w))
 
-    def forward(self, x: Tensor) -> Tensor | tuple[Tensor, Tensor, Tensor]:
+    def forward(self, x: Tensor) -> Tensor | tuple[Tensor, ...]:
         """``remainder(prefix(x))``: cascade logits in training mode, full-res logits otherwise."""
         return self.remainder(self.prefix(x))
 

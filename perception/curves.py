@@ -46,6 +46,7 @@ LOG_COLUMNS = (
     "lr",
     "seconds",
     "images_per_s",
+    "train_depth_loss",
 )
 
 # Figure layout (pixels): a title bar, 2 x 2 panels and a legend column on the right.

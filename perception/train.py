@@ -45,6 +45,7 @@ from hd_gym.files import write_atomic
 from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss
 from perception.condition import check_condition, condition_values, conditioned
 from perception.curves import LOG_COLUMNS
+from perception.depth_target import TARGETS, depth_loss, frame_target
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, SafetyCounts
 
@@ -52,6 +53,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "TrainConfig",
     "augment_batch",
+    "augment_with_targets",
     "checkpoint_meta",
     "load_checkpoint",
     "manifest_sha256",
@@ -95,6 +97,10 @@ class TrainConfig:
     of P(safe), or ``"loss"``, the validation cross entropy). ``condition``: per-frame scalars
     given to the network as constant input planes after the image (``("gsd",)``: the frame's
     ground sample distance; :mod:`perception.condition`), applied after the augmentation.
+    ``aux_depth``: the weight of an auxiliary loss asking the network to predict each frame's
+    rendered geometry from the image (:mod:`perception.depth_target`; a training-only head,
+    inference unchanged); 0 turns it off. ``aux_target``: which geometry (``"plane"`` or
+    ``"relief"``; :data:`perception.depth_target.TARGETS`).
     """
 
     train_dirs: tuple[str, ...]
@@ -122,6 +128,8 @@ class TrainConfig:
     head: str = "official"
     select: str = "miou"
     condition: tuple[str, ...] = ()
+    aux_depth: float = 0.0
+    aux_target: str = "plane"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -131,6 +139,9 @@ class TrainConfig:
             raise ValueError(
                 f"unknown select {self.select!r}; choose one of {', '.join(SELECT_METRICS)}"
             )
+        if self.aux_target not in TARGETS:
+            raise ValueError(f"unknown aux_target {self.aux_target!r}; choose one of "
+                             f"{', '.join(TARGETS)}")  # fmt: skip
         if self.loss_resolution not in LOSS_RESOLUTIONS:
             raise ValueError(f"loss_resolution must be one of {', '.join(LOSS_RESOLUTIONS)}, "
                              f"got {self.loss_resolution!r}")  # fmt: skip
@@ -162,7 +173,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be positive, got {v}")
-        for name in ("momentum", "weight_decay", "brightness", "gamma"):
+        for name in ("momentum", "weight_decay", "brightness", "gamma", "aux_depth"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be non-negative, got {v}")
@@ -236,8 +247,33 @@ def augment_batch(
     the crop is applied (and no photometric jitter), which is what training without
     augmentation uses.
     """
-    out_i, out_l = [], []
-    for img, lab in zip(images, labels, strict=True):
+    img, lab, _ = augment_with_targets(
+        images, labels, None, gen, crop_size=crop_size, brightness=brightness, gamma=gamma,
+        geometric=geometric,
+    )  # fmt: skip
+    return img, lab
+
+
+def augment_with_targets(
+    images: Tensor,
+    labels: Tensor,
+    targets: Tensor | None,
+    gen: torch.Generator,
+    *,
+    crop_size: int | None = None,
+    brightness: float = 0.2,
+    gamma: float = 0.25,
+    geometric: bool = True,
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """:func:`augment_batch` with per-pixel ``targets`` (N, ..., H, W) beside the labels.
+
+    The targets follow the label through the crop, flips and rotation and skip the photometric
+    jitter; the draws from ``gen`` are the same with and without them, so adding a target
+    changes nothing else in a run. Returns ``(images, labels, targets or None)``.
+    """
+    out_i, out_l, out_t = [], [], []
+    for n, (img, lab) in enumerate(zip(images, labels, strict=True)):
+        tgt = targets[n] if targets is not None else None
         h, w = img.shape[-2:]
         if crop_size is not None:
             if crop_size > h or crop_size > w:
@@ -246,22 +282,28 @@ def augment_batch(
             x0 = int(torch.randint(0, w - crop_size + 1, (), generator=gen))
             img = img[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
             lab = lab[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
+            if tgt is not None:
+                tgt = tgt[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
         if geometric:
             flips = torch.rand(2, generator=gen) < 0.5
             dims = [d for d, f in zip((-1, -2), flips.tolist(), strict=True) if f]
             if dims:
                 img, lab = img.flip(dims), lab.flip(dims)
+                tgt = tgt.flip(dims) if tgt is not None else None
             square = img.shape[-1] == img.shape[-2]
             k = int(torch.randint(0, 4, (), generator=gen))
             k = k if square else 2 * (k % 2)
             if k:
                 img, lab = torch.rot90(img, k, (-2, -1)), torch.rot90(lab, k, (-2, -1))
+                tgt = torch.rot90(tgt, k, (-2, -1)) if tgt is not None else None
             factor = _uniform(gen, 1.0 - brightness, 1.0 + brightness)
             g = math.exp(_uniform(gen, -gamma, gamma))
             img = (img.clamp(0.0, 1.0) ** g * factor).clamp(0.0, 1.0)
         out_i.append(img.contiguous())
         out_l.append(lab.contiguous())
-    return torch.stack(out_i), torch.stack(out_l)
+        if tgt is not None:
+            out_t.append(tgt.contiguous())
+    return torch.stack(out_i), torch.stack(out_l), (torch.stack(out_t) if out_t else None)
 
 
 # --------------------------------------------------------------------------- datasets
@@ -342,30 +384,56 @@ def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
     return rows
 
 
-class _Conditioned(torch.utils.data.Dataset):
-    """A dataset's (image, label) tensors with each frame's condition values as a third item."""
+class _Frames(torch.utils.data.Dataset):
+    """A dataset's image and label tensors, with each frame's condition values (``names``) and
+    its geometry target of kind ``depth`` (None: none) as asked; items are dicts with the keys
+    ``image``, ``label`` and, as asked, ``condition`` and ``depth``. Geometry targets are
+    computed once per process and kept (float16, 128 KiB a 256 px frame)."""
 
-    def __init__(self, ds: Dataset, names: Sequence[str], mode: str | None) -> None:
+    def __init__(
+        self, ds: Dataset, names: Sequence[str], mode: str | None, depth: str | None
+    ) -> None:
+        self.ds = ds
         self.frames = ds.as_torch(mode=mode)
-        self.values = torch.from_numpy(frame_conditions(ds, names))
+        self.values = torch.from_numpy(frame_conditions(ds, names)) if names else None
+        self.depth = depth
+        self._targets: dict[int, Tensor] = {}
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor]:
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
         img, lab = self.frames[index]
-        return img, lab, self.values[index]
+        item = {"image": img, "label": lab}
+        if self.values is not None:
+            item["condition"] = self.values[index]
+        if self.depth:
+            item["depth"] = self._target(index).float()
+        return item
+
+    def _target(self, index: int) -> Tensor:
+        t = self._targets.get(index)
+        if t is None:
+            depth, gsd = self.ds.depth_and_gsd(index)
+            t = torch.from_numpy(frame_target(str(self.depth), depth, gsd)).half()
+            self._targets[index] = t
+        return t
 
 
-def _torch_data(ds: Dataset, cfg: TrainConfig) -> Any:
-    """The torch dataset training and validation read: (image, label[, conditions])."""
-    if cfg.condition:
-        return _Conditioned(ds, cfg.condition, cfg.label_mode)
+def _torch_data(ds: Dataset, cfg: TrainConfig, *, training: bool = False) -> Any:
+    """The torch dataset training (``training``) and validation read: (image, label) pairs, or
+    :class:`_Frames`' dicts when the run has conditions or (in training) a geometry target."""
+    depth = cfg.aux_target if training and cfg.aux_depth > 0 else None
+    if cfg.condition or depth:
+        return _Frames(ds, cfg.condition, cfg.label_mode, depth)
     return ds.as_torch(mode=cfg.label_mode)
 
 
-def _split(batch: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
-    return batch[0], batch[1], (batch[2] if len(batch) > 2 else None)
+def _split(batch: Any) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+    """(images, labels, conditions or None, geometry targets or None) of a loaded batch."""
+    if isinstance(batch, dict):
+        return batch["image"], batch["label"], batch.get("condition"), batch.get("depth")
+    return batch[0], batch[1], None, None
 
 
 def _arch(model: BICNet) -> dict[str, Any]:
@@ -375,6 +443,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         "dropout": model.dropout_p,
         "head": model.head,
         **({"condition": list(model.condition)} if model.condition else {}),
+        **({"aux_depth": True} if model.aux_depth else {}),
     }
 
 
@@ -518,7 +587,7 @@ def _validate(
     for ds in val_ds:
         loader = DataLoader(_torch_data(ds, cfg), batch_size=batch, num_workers=cfg.num_workers)
         for parts in loader:
-            img, lab, cond = _split(parts)
+            img, lab, cond, _ = _split(parts)
             if cond is not None:
                 img = conditioned(img, cond)
             img, lab = img.to(dev), lab.to(dev)
@@ -697,14 +766,14 @@ def _train(
     stop_after: int | None,
 ) -> Path:
     last_path, best_path = out / "last.pt", out / "best.pt"
-    data = ConcatDataset([_torch_data(d, cfg) for d in train_ds])
+    data = ConcatDataset([_torch_data(d, cfg, training=True) for d in train_ds])
     n_train = len(data)
     batch = min(cfg.batch_size, n_train)
     steps = n_train // batch
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
     channels = 1 + len(cfg.condition)
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
-                   condition=cfg.condition)  # fmt: skip
+                   condition=cfg.condition, aux_depth=cfg.aux_depth > 0)  # fmt: skip
     model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
@@ -753,7 +822,7 @@ def _train(
             order = torch.randperm(n_train, generator=shuffle).tolist()
             aug = _generator(cfg.seed, epoch, _STREAM_AUGMENT)
             torch.manual_seed(_seed(cfg.seed, epoch, _STREAM_DROPOUT))
-            loss_sum, seen = 0.0, 0
+            loss_sum, depth_sum, seen = 0.0, 0.0, 0
             bar = tqdm(
                 _batches(data, order, batch, cfg.num_workers),
                 total=steps,
@@ -763,9 +832,9 @@ def _train(
                 leave=False,
             )
             for parts in bar:
-                img, lab, cond = _split(parts)
-                img, lab = augment_batch(
-                    img, lab, aug, crop_size=cfg.crop_size, brightness=cfg.brightness,
+                img, lab, cond, tgt = _split(parts)
+                img, lab, tgt = augment_with_targets(
+                    img, lab, tgt, aug, crop_size=cfg.crop_size, brightness=cfg.brightness,
                     gamma=cfg.gamma, geometric=cfg.augment,
                 )  # fmt: skip
                 if cond is not None:  # constant planes: after the photometric jitter
@@ -773,9 +842,15 @@ def _train(
                 img, lab = img.to(dev, non_blocking=True), lab.to(dev, non_blocking=True)
                 if cfg.channels_last:
                     img = img.contiguous(memory_format=torch.channels_last)
-                loss = cascade_loss(model(img), lab, resolution=cfg.loss_resolution)
+                outputs = model(img)
+                loss = cascade_loss(outputs[:3], lab, resolution=cfg.loss_resolution)
+                total = loss
+                if tgt is not None:
+                    d_loss = depth_loss(outputs[3], tgt.to(dev, non_blocking=True))
+                    total = loss + cfg.aux_depth * d_loss
+                    depth_sum += float(d_loss.detach()) * img.shape[0]
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                total.backward()
                 optimizer.step()
                 scheduler.step()
                 loss_sum += float(loss.detach()) * img.shape[0]
@@ -784,6 +859,8 @@ def _train(
             bar.close()
             train_time = time.perf_counter() - t0
             row: dict[str, float] = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen, 1)}
+            if cfg.aux_depth > 0:
+                row["train_depth_loss"] = depth_sum / max(seen, 1)
             row.update(_validate(model, val_ds, batch, dev, cfg))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0

@@ -59,6 +59,7 @@ def _log(
             "lr": 1e-3 * 0.5 * (1 + math.cos(math.pi * e / n)),
             "seconds": 50.0,
             "images_per_s": 15.0 + e,
+            "train_depth_loss": math.nan,  # a run without the auxiliary loss
         }
         lines.append(",".join(f"{row[c]:.6g}" for c in cols))
     (run / "log.csv").write_text("\n".join(lines) + "\n")

@@ -82,9 +82,9 @@ def _bicnet2(cls: type, **kw: Any) -> BICNet:
 
 
 @torch.no_grad()
-def evaluate(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, Any]:
-    """Pooled AUROC of eval-mode P(safe) over every labelled pixel of ``ds``, overall and by
-    sun incidence and GSD (frame bins)."""
+def histograms(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, np.ndarray]:
+    """(2, bins) histograms of eval-mode P(safe) of the safe and the unsafe labelled pixels of
+    ``ds``: overall (``"all"``) and by each frame's sun incidence and GSD."""
     model.eval()
     bins = 1024
     edges = {"incidence_deg": (20, 35, 50, 70), "gsd_m": (0.05, 0.075, 0.11, 0.16)}
@@ -104,7 +104,15 @@ def evaluate(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, Any]:
             keys.append(f"{name} {e[j]}-{e[j + 1]}")
         for key in keys:
             hists[key] = hists.get(key, 0) + h
-    return {key: (T._auroc_from_histograms(h[0], h[1]), int(h.sum())) for key, h in hists.items()}
+    return hists
+
+
+def aurocs(hists: dict[str, np.ndarray]) -> dict[str, tuple[float, int]]:
+    """Pooled AUROC and pixel count of each histogram pair."""
+    return {
+        key: (T._auroc_from_histograms(h[0], h[1]), int(h.sum()))
+        for key, h in sorted(hists.items())
+    }
 
 
 def main() -> None:
@@ -139,9 +147,15 @@ def main() -> None:
     print(log.read_text())
     if a.evaluate:
         model, _ = T.load_checkpoint(a.out / "best.pt")
+        pooled: dict[str, np.ndarray] = {}
         for root in a.evaluate:
-            for key, (auc, n) in evaluate(model, Dataset(root), a.input == "image+depth").items():
+            hists = histograms(model, Dataset(root), a.input == "image+depth")
+            for key, (auc, n) in aurocs(hists).items():
                 print(f"{root.name}\t{key}\tAUROC {auc:.4f}\t{n} px")
+            for key, h in hists.items():
+                pooled[key] = pooled.get(key, 0) + h
+        for key, (auc, n) in aurocs(pooled).items():
+            print(f"pooled\t{key}\tAUROC {auc:.4f}\t{n} px")
 
 
 if __name__ == "__main__":

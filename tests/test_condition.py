@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from hd_gym.dataset import generate_dataset
 from perception.bicnet import BICNet, cascade_loss
 from perception.condition import (
     GSD_RANGE_M,
@@ -23,7 +21,6 @@ from perception.evaluate import evaluate
 from perception.mc import mc_predict
 from perception.train import TrainConfig, frame_conditions, load_checkpoint, train
 
-SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=3)
 
 
@@ -141,28 +138,18 @@ def test_mc_predict_asks_for_the_planes() -> None:
     assert model_input(plain, img) is img
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("cond_data")
-    return {
-        "train": generate_dataset(
-            root / "nightingale", site="nightingale", frames=4, seed=1, **SMALL
-        ),
-        "val": generate_dataset(root / "osprey", site="osprey", frames=2, seed=2, **SMALL),
-    }
-
-
-def test_frame_conditions_read_each_frames_gsd(data) -> None:
+def test_frame_conditions_read_each_frames_gsd(tiny_train_val) -> None:
     from hd_gym.dataset import Dataset
 
-    ds = Dataset(data["train"])
+    ds = Dataset(tiny_train_val["train"])
     rows = frame_conditions(ds, ("gsd",))
     want = [encode_gsd(ds[k].metadata["gsd_m"]) for k in range(len(ds))]
     np.testing.assert_allclose(rows[:, 0], want, rtol=1e-6)
     assert frame_conditions(ds, ()).shape == (len(ds), 0)
 
 
-def test_conditioned_training_checkpoint_evaluation_and_resume(data, tmp_path) -> None:
+def test_conditioned_training_checkpoint_evaluation_and_resume(tiny_train_val, tmp_path) -> None:
+    data = tiny_train_val
     cfg = TrainConfig(train_dirs=(str(data["train"]),), val_dirs=(str(data["val"]),),
                       head="hires", dropout=0.1, condition=("gsd",), **FAST)  # fmt: skip
     run = tmp_path / "run"
@@ -171,7 +158,7 @@ def test_conditioned_training_checkpoint_evaluation_and_resume(data, tmp_path) -
     assert meta["arch"]["in_channels"] == 2 and meta["arch"]["condition"] == ["gsd"]
     assert meta["config"]["condition"] == ["gsd"] and model.condition == ("gsd",)
     assert 0.0 < meta["entropy_threshold"] <= math.log(2.0) + 1e-6
-    ev = evaluate(model, data["val"], threshold=meta["entropy_threshold"], samples=2,
+    ev = evaluate(model, tiny_train_val["val"], threshold=meta["entropy_threshold"], samples=2,
                   examples=0, progress=False)  # fmt: skip
     assert 0.0 <= ev.pooled["without"]["accuracy"] <= 1.0
     # the condition decides the run: resuming under another is refused, naming it

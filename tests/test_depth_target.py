@@ -4,14 +4,13 @@ augmentation that carries it, the training-only head and a run that uses it."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from hd_gym.dataset import Dataset, generate_dataset
+from hd_gym.dataset import Dataset
 from perception.bicnet import BICNet
 from perception.depth_target import (
     RELIEF_SCALE_PX,
@@ -30,7 +29,6 @@ from perception.train import (
     train,
 )
 
-SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=3)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -161,8 +159,8 @@ def test_the_depth_head_is_training_only(head: str) -> None:
     assert len(plain(x)) == 3
 
 
-def test_the_depth_head_learns_the_geometry_of_a_frame(data) -> None:
-    ds = Dataset(data["train"])
+def test_the_depth_head_learns_the_geometry_of_a_frame(tiny_train_val) -> None:
+    ds = Dataset(tiny_train_val["train"])
     depth, gsd = ds.depth_and_gsd(0)
     target = torch.from_numpy(depth_target(depth, gsd))[None]
     img = torch.from_numpy(ds[0].image.astype(np.float32) / 255.0)[None, None]
@@ -181,19 +179,8 @@ def test_the_depth_head_learns_the_geometry_of_a_frame(data) -> None:
     assert last < 0.5 * baseline and last < 0.5 * first
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("depth_data")
-    return {
-        "train": generate_dataset(
-            root / "nightingale", site="nightingale", frames=4, seed=1, **SMALL
-        ),
-        "val": generate_dataset(root / "osprey", site="osprey", frames=2, seed=2, **SMALL),
-    }
-
-
-def test_depth_and_gsd_read_what_the_frame_holds(data) -> None:
-    ds = Dataset(data["train"])
+def test_depth_and_gsd_read_what_the_frame_holds(tiny_train_val) -> None:
+    ds = Dataset(tiny_train_val["train"])
     for k in range(len(ds)):
         frame = ds[k]
         depth, gsd = ds.depth_and_gsd(k)
@@ -201,7 +188,8 @@ def test_depth_and_gsd_read_what_the_frame_holds(data) -> None:
         assert gsd == frame.metadata["gsd_m"]
 
 
-def test_training_with_the_auxiliary_loss_records_and_resumes(data, tmp_path) -> None:
+def test_training_with_the_auxiliary_loss_records_and_resumes(tiny_train_val, tmp_path) -> None:
+    data = tiny_train_val
     cfg = TrainConfig(train_dirs=(str(data["train"]),), val_dirs=(str(data["val"]),),
                       head="hires", dropout=0.1, aux_depth=1.0, **FAST)  # fmt: skip
     run = tmp_path / "run"

@@ -596,6 +596,7 @@ class Dataset:
         try:
             self.manifest: dict = json.loads(path.read_text())
             self._n = int(self.manifest["frame_count"])
+            self._rows: dict[int, dict] | None = None
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"not a bennu-hd dataset: unreadable {path} ({exc})") from exc
 
@@ -642,14 +643,7 @@ class Dataset:
         for m in MODES:
             if m != self.mode:
                 labels[m] = _read_png(self.path(k, f"_label_{m}.png"))
-        npz = self.path(k, ".npz")
-        if not npz.is_file():
-            raise DatasetFrameError(npz, "missing")
-        try:
-            with np.load(npz, allow_pickle=False) as z:
-                depth, shadow = z["depth"], z["shadow"]
-        except Exception as exc:  # noqa: BLE001 - zip/format errors come in many types
-            raise DatasetFrameError(npz, f"unreadable npz ({exc})") from exc
+        depth, shadow = self._npz(k, "depth", "shadow")
         return StoredFrame(index=k, image=image, label=labels[self.mode], depth=depth,
                            shadow=shadow, metadata=meta, labels=labels)  # fmt: skip
 
@@ -663,23 +657,33 @@ class Dataset:
         suffix = "_label.png" if m == self.mode else f"_label_{m}.png"
         return _read_png(self.path(k, ".png")), _read_png(self.path(k, suffix))
 
-    def depth_and_gsd(self, index: int) -> tuple[np.ndarray, float]:
-        """Frame ``index``'s depth map (float32, NaN = no surface) and GSD in metres per pixel,
-        reading the npz and the manifest's frame list (the frame's JSON where that lacks it)."""
-        k = self._frame(index)
+    def _npz(self, k: int, *keys: str) -> tuple[np.ndarray, ...]:
+        """The arrays ``keys`` of frame ``k``'s npz (DatasetFrameError when missing or bad)."""
         npz = self.path(k, ".npz")
         if not npz.is_file():
             raise DatasetFrameError(npz, "missing")
         try:
             with np.load(npz, allow_pickle=False) as z:
-                depth = z["depth"]
+                return tuple(z[key] for key in keys)
         except Exception as exc:  # noqa: BLE001 - zip/format errors come in many types
             raise DatasetFrameError(npz, f"unreadable npz ({exc})") from exc
-        listed = self.manifest.get("frames") or []
-        row = listed[k] if k < len(listed) and isinstance(listed[k], dict) else {}
-        if row.get("index") == k and "gsd_m" in row:
-            return depth, float(row["gsd_m"])
-        return depth, float(self[k].metadata["gsd_m"])
+
+    def listed(self, index: int) -> dict:
+        """Frame ``index``'s row of the manifest's frame list (GSD, sun incidence, viewing
+        angle, ...), read without opening a frame file; ``{}`` where the list lacks it."""
+        k = self._frame(index)
+        if self._rows is None:
+            rows = self.manifest.get("frames") or []
+            self._rows = {int(f["index"]): f for f in rows if isinstance(f, dict) and "index" in f}
+        return self._rows.get(k, {})
+
+    def depth_and_gsd(self, index: int) -> tuple[np.ndarray, float]:
+        """Frame ``index``'s depth map (float32, NaN = no surface) and GSD in metres per pixel,
+        reading the npz and the manifest's frame list (the frame's JSON where that lacks it)."""
+        k = self._frame(index)
+        (depth,) = self._npz(k, "depth")
+        gsd = self.listed(k).get("gsd_m")
+        return depth, float(gsd if gsd is not None else self[k].metadata["gsd_m"])
 
     def __iter__(self) -> Iterator[StoredFrame]:
         return self.iter()

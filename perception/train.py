@@ -273,36 +273,29 @@ def augment_with_targets(
     """
     out_i, out_l, out_t = [], [], []
     for n, (img, lab) in enumerate(zip(images, labels, strict=True)):
-        tgt = targets[n] if targets is not None else None
+        parts = [img, lab] if targets is None else [img, lab, targets[n]]  # moved together
         h, w = img.shape[-2:]
         if crop_size is not None:
             if crop_size > h or crop_size > w:
                 raise ValueError(f"crop_size {crop_size} exceeds the image size {h}x{w}")
             y0 = int(torch.randint(0, h - crop_size + 1, (), generator=gen))
             x0 = int(torch.randint(0, w - crop_size + 1, (), generator=gen))
-            img = img[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
-            lab = lab[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
-            if tgt is not None:
-                tgt = tgt[..., y0 : y0 + crop_size, x0 : x0 + crop_size]
+            parts = [p[..., y0 : y0 + crop_size, x0 : x0 + crop_size] for p in parts]
         if geometric:
             flips = torch.rand(2, generator=gen) < 0.5
             dims = [d for d, f in zip((-1, -2), flips.tolist(), strict=True) if f]
             if dims:
-                img, lab = img.flip(dims), lab.flip(dims)
-                tgt = tgt.flip(dims) if tgt is not None else None
-            square = img.shape[-1] == img.shape[-2]
+                parts = [p.flip(dims) for p in parts]
+            square = parts[0].shape[-1] == parts[0].shape[-2]
             k = int(torch.randint(0, 4, (), generator=gen))
             k = k if square else 2 * (k % 2)
             if k:
-                img, lab = torch.rot90(img, k, (-2, -1)), torch.rot90(lab, k, (-2, -1))
-                tgt = torch.rot90(tgt, k, (-2, -1)) if tgt is not None else None
+                parts = [torch.rot90(p, k, (-2, -1)) for p in parts]
             factor = _uniform(gen, 1.0 - brightness, 1.0 + brightness)
             g = math.exp(_uniform(gen, -gamma, gamma))
-            img = (img.clamp(0.0, 1.0) ** g * factor).clamp(0.0, 1.0)
-        out_i.append(img.contiguous())
-        out_l.append(lab.contiguous())
-        if tgt is not None:
-            out_t.append(tgt.contiguous())
+            parts[0] = (parts[0].clamp(0.0, 1.0) ** g * factor).clamp(0.0, 1.0)
+        for out, part in zip((out_i, out_l, out_t), parts, strict=False):
+            out.append(part.contiguous())
     return torch.stack(out_i), torch.stack(out_l), (torch.stack(out_t) if out_t else None)
 
 
@@ -375,10 +368,9 @@ def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
     rows = np.zeros((len(ds), len(names)), np.float32)
     if not names:
         return rows
-    listed = {int(f["index"]): f for f in ds.manifest.get("frames") or [] if "index" in f}
     for k in range(len(ds)):
         try:
-            rows[k] = condition_values(names, listed.get(k, {}))
+            rows[k] = condition_values(names, ds.listed(k))
         except ValueError:  # not in the manifest's list: the frame's own JSON
             rows[k] = condition_values(names, ds[k].metadata)
     return rows

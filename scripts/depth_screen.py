@@ -90,7 +90,6 @@ def histograms(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, np.nda
     edges = {"incidence_deg": (20, 35, 50, 70), "gsd_m": (0.05, 0.075, 0.11, 0.16)}
     hists: dict[str, np.ndarray] = {}
     data = _WithDepth(ds, None) if with_depth else ds.as_torch()
-    listed = ds.manifest["frames"]
     for k in range(len(ds)):
         x, lab = data[k]
         p = torch.softmax(model(x[None]).float(), 1)[0, 1].numpy()
@@ -99,7 +98,7 @@ def histograms(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, np.nda
         h = np.stack([np.bincount(idx[lab == c], minlength=bins) for c in (1, 0)])
         keys = ["all"]
         for name, e in edges.items():
-            v = listed[k]["sun_incidence_deg" if name == "incidence_deg" else name]
+            v = ds.listed(k)["sun_incidence_deg" if name == "incidence_deg" else name]
             j = int(np.clip(np.searchsorted(e, v) - 1, 0, len(e) - 2))
             keys.append(f"{name} {e[j]}-{e[j + 1]}")
         for key in keys:

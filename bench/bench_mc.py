@@ -1,6 +1,7 @@
 """Benchmark MC-dropout inference: prefix reuse + batched samples against T full passes.
 
     python bench/bench_mc.py [--samples 8] [--repeats 3] [--sizes 256 512 1024]
+                             [--head official|hires] [--high-depth N]
 
 For each square image size it prints the median wall time (ms) of :func:`mc_predict` (the
 deterministic prefix once, the T stochastic remainders stacked along the batch, channels_last
@@ -27,12 +28,16 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024])
+    ap.add_argument("--head", choices=("official", "hires"), default="official")
+    ap.add_argument("--high-depth", type=int, default=0, help="extra 1/4 high-branch convs")
     args = ap.parse_args()
 
     torch.manual_seed(0)
-    model = BICNet(num_classes=2, in_channels=1).eval()
+    model = BICNet(num_classes=2, in_channels=1, head=args.head, high_depth=args.high_depth)
+    model = model.eval()
     rng = np.random.default_rng(0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, T = {args.samples}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, T = {args.samples}, "
+          f"head {args.head}, high_depth {args.high_depth}")  # fmt: skip
     print(f"{'size':>6} {'fast ms':>10} {'plain ms':>10} {'speed-up':>9}")
     for size in args.sizes:
         img = rng.integers(0, 256, size=(size, size), dtype=np.uint8)

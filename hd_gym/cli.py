@@ -263,7 +263,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       loss_resolution=args.loss_resolution, dropout=args.dropout,
                       channels_last=args.channels_last, head=args.head,
                       select=args.select, condition=condition,
-                      aux_depth=args.aux_depth, aux_target=args.aux_target)  # fmt: skip
+                      aux_depth=args.aux_depth, aux_target=args.aux_target,
+                      high_depth=args.high_depth)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -400,6 +401,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("official", "hires"),
         default="official",
         help="BICNet topology: the paper's (1/8 logits) or the 1/4-resolution head",
+    )
+    p.add_argument(
+        "--high-depth",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N extra 3x3 convs on BICNet's 1/4-resolution high branch (0: the paper's)",
     )
     p.add_argument(
         "--condition",

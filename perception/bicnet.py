@@ -221,6 +221,7 @@ class BICNet(nn.Module):
         head: str = "official",
         condition: Sequence[str] = (),
         aux_depth: bool = False,
+        high_depth: int = 0,
     ) -> None:
         """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
 
@@ -234,6 +235,10 @@ class BICNet(nn.Module):
         ``aux_depth``: a 1x1 head on the last features before the classifier predicts the
         frame's geometry (:mod:`perception.depth_target`) as a fourth training-mode output;
         training only, so inference, MC dropout and the logits are unchanged.
+        ``high_depth``: beyond the paper, that many extra 3x3 conv + BN + ReLU layers (32
+        channels) on the 1/4-resolution high branch, before its dropout site: a deeper reading
+        of the finest image detail, in the deterministic prefix, so MC passes do not repeat it.
+        0 is the paper's two-conv branch.
         """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
@@ -244,8 +249,11 @@ class BICNet(nn.Module):
                              f"channel among in_channels={in_channels}")  # fmt: skip
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
+        if isinstance(high_depth, bool) or int(high_depth) != high_depth or high_depth < 0:
+            raise ValueError(f"high_depth must be a non-negative integer, got {high_depth!r}")
         self.num_classes = num_classes
         self.in_channels = in_channels
+        self.high_depth = int(high_depth)
         self.dropout_p = dropout
         self.head = head
         self.condition = condition
@@ -273,6 +281,7 @@ class BICNet(nn.Module):
         # high branch (full input) -> 1/8
         self.high1 = ConvBN(in_channels, 32, 3, stride=2)
         self.high2 = ConvBN(32, 32, 3, stride=2)
+        self.high_extra = nn.Sequential(*(ConvBN(32, 32, 3) for _ in range(self.high_depth)))
         self.drop_high2 = MCDropout2d(32, dropout)
         self.high3 = ConvBN(32, 64, 3, stride=2)
         self.drop_high3 = MCDropout2d(64, dropout)
@@ -336,11 +345,12 @@ class BICNet(nn.Module):
 
     # ----------------------------------------------------------------------------- forward
     def prefix(self, x: Tensor) -> PrefixState:
-        """Deterministic part: input resize, stem + max-pool, and the first two high convs."""
+        """Deterministic part: input resize, stem + max-pool, and the 1/4 high convs."""
         self.check_input(x)
         h, w = x.shape[-2:]
         half = _resize(x, (h // 2, w // 2))
-        return PrefixState(stem=self.stem(half), high=self.high2(self.high1(x)), size=(h, w))
+        high = self.high_extra(self.high2(self.high1(x)))
+        return PrefixState(stem=self.stem(half), high=high, size=(h, w))
 
     def remainder(self, state: PrefixState) -> Tensor | tuple[Tensor, ...]:
         """Stochastic part, from the first dropout site on each branch to the logits."""

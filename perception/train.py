@@ -100,7 +100,8 @@ class TrainConfig:
     ``aux_depth``: the weight of an auxiliary loss asking the network to predict each frame's
     rendered geometry from the image (:mod:`perception.depth_target`; a training-only head,
     inference unchanged); 0 turns it off. ``aux_target``: which geometry (``"plane"`` or
-    ``"relief"``; :data:`perception.depth_target.TARGETS`).
+    ``"relief"``; :data:`perception.depth_target.TARGETS`). ``high_depth``: extra 3x3 convs on
+    BICNet's 1/4-resolution high branch (:class:`perception.bicnet.BICNet`; 0: the paper's).
     """
 
     train_dirs: tuple[str, ...]
@@ -130,6 +131,7 @@ class TrainConfig:
     condition: tuple[str, ...] = ()
     aux_depth: float = 0.0
     aux_target: str = "plane"
+    high_depth: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -151,6 +153,9 @@ class TrainConfig:
             raise ValueError("train_dirs must name at least one dataset directory")
         if not self.val_dirs:
             raise ValueError("val_dirs must name at least one dataset directory")
+        hd = self.high_depth
+        if isinstance(hd, bool) or int(hd) != hd or hd < 0:
+            raise ValueError(f"high_depth must be a non-negative integer, got {hd!r}")
         for name in ("epochs", "batch_size", "mc_samples", "threshold_images"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -436,6 +441,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         "head": model.head,
         **({"condition": list(model.condition)} if model.condition else {}),
         **({"aux_depth": True} if model.aux_depth else {}),
+        **({"high_depth": model.high_depth} if model.high_depth else {}),
     }
 
 
@@ -765,7 +771,8 @@ def _train(
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
     channels = 1 + len(cfg.condition)
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
-                   condition=cfg.condition, aux_depth=cfg.aux_depth > 0)  # fmt: skip
+                   condition=cfg.condition, aux_depth=cfg.aux_depth > 0,
+                   high_depth=cfg.high_depth)  # fmt: skip
     model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)

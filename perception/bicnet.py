@@ -42,6 +42,7 @@ __all__ = [
     "MCDropout2d",
     "PrefixState",
     "cascade_loss",
+    "check_high_depth",
     "fold_batchnorm",
     "mc_dropout",
 ]
@@ -65,6 +66,17 @@ def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
     if x.shape[1] <= 4 and not x.is_contiguous():
         x = x.contiguous()
     return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+
+
+def check_high_depth(value: object) -> int:
+    """``value`` as the number of extra 1/4 high-branch convs; ValueError unless an integer >= 0."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not (value >= 0 and float(value).is_integer())
+    ):
+        raise ValueError(f"high_depth must be a non-negative integer, got {value!r}")
+    return int(value)
 
 
 class MCDropout2d(nn.Dropout2d):
@@ -249,11 +261,9 @@ class BICNet(nn.Module):
                              f"channel among in_channels={in_channels}")  # fmt: skip
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
-        if isinstance(high_depth, bool) or int(high_depth) != high_depth or high_depth < 0:
-            raise ValueError(f"high_depth must be a non-negative integer, got {high_depth!r}")
         self.num_classes = num_classes
         self.in_channels = in_channels
-        self.high_depth = int(high_depth)
+        self.high_depth = check_high_depth(high_depth)
         self.dropout_p = dropout
         self.head = head
         self.condition = condition

@@ -42,7 +42,7 @@ from tqdm import tqdm
 from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
-from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss
+from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss, check_high_depth
 from perception.condition import check_condition, condition_values, conditioned
 from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
@@ -153,9 +153,7 @@ class TrainConfig:
             raise ValueError("train_dirs must name at least one dataset directory")
         if not self.val_dirs:
             raise ValueError("val_dirs must name at least one dataset directory")
-        hd = self.high_depth
-        if isinstance(hd, bool) or int(hd) != hd or hd < 0:
-            raise ValueError(f"high_depth must be a non-negative integer, got {hd!r}")
+        object.__setattr__(self, "high_depth", check_high_depth(self.high_depth))
         for name in ("epochs", "batch_size", "mc_samples", "threshold_images"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:

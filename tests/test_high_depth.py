@@ -22,7 +22,7 @@ def test_depth_zero_is_the_paper_branch_and_each_layer_adds_one_conv_bn() -> Non
     for depth in (1, 3):
         n = sum(p.numel() for p in BICNet(head="hires", high_depth=depth).parameters())
         assert n - n0 == depth * (32 * 32 * 9 + 2 * 32)  # a bias-free 3x3 conv and a BN each
-    for bad in (-1, 1.5, True):
+    for bad in (-1, 1.5, True, float("inf")):
         with pytest.raises(ValueError, match="high_depth"):
             BICNet(high_depth=bad)  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="high_depth"):

@@ -629,15 +629,20 @@ class Dataset:
             raise IndexError(f"frame {index} out of range for a dataset of {self._n} frames")
         return k
 
-    def __getitem__(self, index: int) -> StoredFrame:
-        k = self._frame(index)
-        jp = self.path(k, ".json")
+    def metadata(self, index: int) -> dict:
+        """Frame ``index``'s JSON metadata, reading that file only (``self[index]`` reads every
+        file of the frame)."""
+        jp = self.path(self._frame(index), ".json")
         if not jp.is_file():
             raise DatasetFrameError(jp, "missing (frame not generated; re-run generate)")
         try:
-            meta = json.loads(jp.read_text())
+            return json.loads(jp.read_text())
         except (OSError, ValueError) as exc:
             raise DatasetFrameError(jp, f"unreadable json ({exc})") from exc
+
+    def __getitem__(self, index: int) -> StoredFrame:
+        k = self._frame(index)
+        meta = self.metadata(k)
         image = _read_png(self.path(k, ".png"))
         labels = {self.mode: _read_png(self.path(k, "_label.png"))}
         for m in MODES:
@@ -683,7 +688,7 @@ class Dataset:
         k = self._frame(index)
         (depth,) = self._npz(k, "depth")
         gsd = self.listed(k).get("gsd_m")
-        return depth, float(gsd if gsd is not None else self[k].metadata["gsd_m"])
+        return depth, float(gsd if gsd is not None else self.metadata(k)["gsd_m"])
 
     def __iter__(self) -> Iterator[StoredFrame]:
         return self.iter()

@@ -375,7 +375,7 @@ def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
         try:
             rows[k] = condition_values(names, ds.listed(k))
         except ValueError:  # not in the manifest's list: the frame's own JSON
-            rows[k] = condition_values(names, ds[k].metadata)
+            rows[k] = condition_values(names, ds.metadata(k))
     return rows
 
 

@@ -186,6 +186,12 @@ def test_depth_and_gsd_read_what_the_frame_holds(tiny_train_val) -> None:
         depth, gsd = ds.depth_and_gsd(k)
         np.testing.assert_array_equal(depth, frame.depth)
         assert gsd == frame.metadata["gsd_m"]
+        assert ds.metadata(k) == frame.metadata
+    bare = Dataset(tiny_train_val["train"])  # a manifest without its frame list: the JSON's
+    bare.manifest["frames"] = []
+    assert [bare.depth_and_gsd(k)[1] for k in range(len(bare))] == [
+        ds[k].metadata["gsd_m"] for k in range(len(ds))
+    ]
 
 
 def test_training_with_the_auxiliary_loss_records_and_resumes(tiny_train_val, tmp_path) -> None:

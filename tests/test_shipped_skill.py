@@ -76,3 +76,39 @@ def test_a_random_official_bicnet_fails_its_bar(frames, seed: int) -> None:
     torch.manual_seed(seed)
     got = _auroc(BICNet(dropout=0.1), frames)
     assert got < OFFICIAL_SKILL_AUROC, got
+
+
+# The candidate trained on `ocams`-look renders (scripts/look_perception.sh,
+# docs/training.md "The renders' look"): 0.864 on these 6 frames rendered in its own look, 0.52
+# on their legacy renders (0.41 on the legacy validation frames), so it is held to the
+# default's bar on frames of its look. It is not meant for legacy frames.
+OCAMS = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_ocams_lr3e-3.pt"
+
+
+@pytest.fixture(scope="module")
+def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
+    root = tmp_path_factory.mktemp("skill_ocams")
+    out = []
+    for site in SITES:
+        d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, look="ocams",
+                             progress=False)  # fmt: skip
+        ds = Dataset(d)
+        out += [ds.image_and_label(k) for k in range(len(ds))]
+    return out
+
+
+def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames) -> None:
+    model, meta = load_checkpoint(OCAMS)
+    assert model.head == "hires"
+    got = _auroc(model, ocams_frames)
+    print("ocams candidate on ocams frames", got, "on legacy frames", _auroc(model, frames))
+    assert got >= SKILL_AUROC, (got, meta.get("provenance"))
+    # the same poses and labels: the look changes the image only
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(ocams_frames, frames, strict=True))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_random_bicnet_fails_the_bar_on_ocams_frames(ocams_frames, seed: int) -> None:
+    torch.manual_seed(seed)
+    got = _auroc(BICNet(dropout=0.1, head="hires"), ocams_frames)
+    assert got < SKILL_AUROC, got

@@ -5,7 +5,7 @@ suns 20-70 deg and labels) with only the look's sensor (``OCAMS_PHOTOMETRY``: PS
 tone curve, exposure) over the legacy shading, no sub-cell relief, into ``runs/data_sensor``.
 Then screen it as the looks were screened::
 
-    python scripts/look_ablation.py      # ~11 min of rendering, one process
+    python scripts/look_ablation.py      # ~4 min of rendering here, one process
     python scripts/depth_screen.py --input image --data runs/data_sensor \
         --out runs/screen_look/sensor6 --epochs 6 --evaluate runs/data_sensor/*_val
 

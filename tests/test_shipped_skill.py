@@ -27,15 +27,20 @@ OFFICIAL = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bic
 OFFICIAL_SKILL_AUROC = 0.74
 
 
-@pytest.fixture(scope="module")
-def frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
-    root = tmp_path_factory.mktemp("skill")
+def _render(root: Path, look: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(image, label) of 3 fresh frames a site of SITES in ``look``."""
     out = []
     for site in SITES:
-        d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, progress=False)
+        d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, look=look,
+                             progress=False)  # fmt: skip
         ds = Dataset(d)
         out += [ds.image_and_label(k) for k in range(len(ds))]
     return out
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
+    return _render(tmp_path_factory.mktemp("skill"), "legacy")
 
 
 def _auroc(model: BICNet, frames: list[tuple[np.ndarray, np.ndarray]]) -> float:
@@ -87,21 +92,13 @@ OCAMS = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet
 
 @pytest.fixture(scope="module")
 def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
-    root = tmp_path_factory.mktemp("skill_ocams")
-    out = []
-    for site in SITES:
-        d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, look="ocams",
-                             progress=False)  # fmt: skip
-        ds = Dataset(d)
-        out += [ds.image_and_label(k) for k in range(len(ds))]
-    return out
+    return _render(tmp_path_factory.mktemp("skill_ocams"), "ocams")
 
 
 def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames) -> None:
     model, meta = load_checkpoint(OCAMS)
     assert model.head == "hires"
     got = _auroc(model, ocams_frames)
-    print("ocams candidate on ocams frames", got, "on legacy frames", _auroc(model, frames))
     assert got >= SKILL_AUROC, (got, meta.get("provenance"))
     # the same poses and labels: the look changes the image only
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(ocams_frames, frames, strict=True))

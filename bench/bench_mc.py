@@ -1,13 +1,15 @@
 """Benchmark MC-dropout inference: prefix reuse + batched samples against T full passes.
 
     python bench/bench_mc.py [--samples 8] [--repeats 3] [--sizes 256 512 1024]
-                             [--head official|hires] [--high-depth N]
+                             [--head official|hires] [--high-depth N] [--views 1 8]
 
 For each square image size it prints the median wall time (ms) of :func:`mc_predict` (the
 deterministic prefix once, the T stochastic remainders stacked along the batch, channels_last
 where it pays, batch norm folded into the convs) and of :func:`mc_predict_plain` (T full
 forward passes of the model as trained), and their ratio. The two
-are timed alternately so that machine load affects both alike.
+are timed alternately so that machine load affects both alike. With ``--views``, one row per
+size and number of dihedral views the T passes are spread over (``perception.mc.DIHEDRAL``);
+``plain`` is then always the paper's T full passes of one view, the cost to beat.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024])
     ap.add_argument("--head", choices=("official", "hires"), default="official")
     ap.add_argument("--high-depth", type=int, default=0, help="extra 1/4 high-branch convs")
+    ap.add_argument("--views", type=int, nargs="+", default=[1], choices=(1, 2, 4, 8),
+                    help="dihedral views of mc_predict, one row each")  # fmt: skip
     args = ap.parse_args()
 
     torch.manual_seed(0)
@@ -38,21 +42,24 @@ def main() -> None:
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, T = {args.samples}, "
           f"head {args.head}, high_depth {args.high_depth}")  # fmt: skip
-    print(f"{'size':>6} {'fast ms':>10} {'plain ms':>10} {'speed-up':>9}")
+    print(f"{'size':>6} {'views':>6} {'fast ms':>10} {'plain ms':>10} {'speed-up':>9}")
     for size in args.sizes:
         img = rng.integers(0, 256, size=(size, size), dtype=np.uint8)
-        fns = {"fast": mc_predict, "plain": mc_predict_plain}
-        for fn in fns.values():  # warm-up
-            fn(model, img, args.samples, seed=0)
+        fns = {f"fast{v}": (mc_predict, v) for v in args.views}
+        fns["plain"] = (mc_predict_plain, 1)
+        for fn, v in fns.values():  # warm-up
+            fn(model, img, args.samples, seed=0, views=v)
         times: dict[str, list[float]] = {k: [] for k in fns}
         for _ in range(args.repeats):
-            for name, fn in fns.items():
+            for name, (fn, v) in fns.items():
                 t0 = time.perf_counter()
-                fn(model, img, args.samples, seed=0)
+                fn(model, img, args.samples, seed=0, views=v)
                 times[name].append(time.perf_counter() - t0)
-        fast = statistics.median(times["fast"]) * 1e3
         plain = statistics.median(times["plain"]) * 1e3
-        print(f"{size:>6} {fast:>10.1f} {plain:>10.1f} {plain / fast:>8.2f}x", flush=True)
+        for v in args.views:
+            fast = statistics.median(times[f"fast{v}"]) * 1e3
+            print(f"{size:>6} {v:>6} {fast:>10.1f} {plain:>10.1f} {plain / fast:>8.2f}x",
+                  flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -43,6 +44,7 @@ __all__ = [
     "PrefixState",
     "cascade_loss",
     "check_high_depth",
+    "check_views",
     "fold_batchnorm",
     "mc_dropout",
 ]
@@ -51,6 +53,10 @@ PSP_BINS: tuple[int, ...] = (6, 3, 2, 1)
 
 
 HEADS = ("official", "hires")
+
+# Sizes of the dihedral test-time ensembles :func:`perception.mc.mc_predict` can pool: the
+# identity, {id, left-right flip}, the four flips and half turn, all eight symmetries of a square.
+VIEWS = (1, 2, 4, 8)
 LOSS_RESOLUTIONS = ("nearest", "full", "soft")
 
 
@@ -66,6 +72,13 @@ def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
     if x.shape[1] <= 4 and not x.is_contiguous():
         x = x.contiguous()
     return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+
+
+def check_views(value: object) -> int:
+    """``value`` as a dihedral ensemble size; ValueError unless one of :data:`VIEWS`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value not in VIEWS:
+        raise ValueError(f"views must be one of {', '.join(map(str, VIEWS))}, got {value!r}")
+    return int(value)
 
 
 def check_high_depth(value: object) -> int:
@@ -234,6 +247,7 @@ class BICNet(nn.Module):
         condition: Sequence[str] = (),
         aux_depth: bool = False,
         high_depth: int = 0,
+        views: int = 1,
     ) -> None:
         """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
 
@@ -251,6 +265,10 @@ class BICNet(nn.Module):
         channels) on the 1/4-resolution high branch, before its dropout site: a deeper reading
         of the finest image detail, in the deterministic prefix, so MC passes do not repeat it.
         0 is the paper's two-conv branch.
+        ``views``: beyond the paper, the size of the dihedral test-time ensemble that
+        :func:`perception.mc.mc_predict` spreads its MC passes over by default (1: every pass
+        sees the image as it is, the paper's inference). An inference setting, not weights:
+        it changes no parameter, and the checkpoint records it so that every user predicts alike.
         """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
@@ -268,6 +286,7 @@ class BICNet(nn.Module):
         self.head = head
         self.condition = condition
         self.aux_depth = bool(aux_depth)
+        self.views = check_views(views)
         self._mc = False
 
         # medium branch (1/2 input): stem + pool -> 1/8, res2, res3_1 -> 1/16

@@ -126,6 +126,16 @@ def cmd_ship(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_views(args: argparse.Namespace) -> int:
+    """Write a checkpoint that predicts with a dihedral test-time ensemble."""
+    from perception.default import with_views
+
+    out = with_views(args.checkpoint, args.out, args.views, train_dirs=args.train,
+                     val_dirs=args.val)  # fmt: skip
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, views {args.views})")
+    return 0
+
+
 def cmd_curves(args: argparse.Namespace) -> int:
     """Draw the training curves of runs (directories or log.csv files) and summarise each."""
     from perception import curves
@@ -194,6 +204,20 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--provenance", required=True, help="the command that trained it")
     p.add_argument("--out", default=None, help="default: perception/weights/bicnet_default.pt")
     p.set_defaults(func=cmd_ship)
+
+    p = sub.add_parser("views", help="a checkpoint that pools its MC passes over image symmetries")
+    p.add_argument("checkpoint", help="a finished or shipped checkpoint (.pt)")
+    p.add_argument("--views", type=int, required=True, choices=(1, 2, 4, 8),
+                   help="dihedral views the MC passes are spread over (1: the paper's)",
+                   )  # fmt: skip
+    p.add_argument("--out", required=True, help="the new checkpoint (.pt)")
+    p.add_argument("--train", nargs="+", default=None, metavar="DIR",
+                   help="the run's training datasets (default: the recorded ones), for the "
+                   "entropy threshold")  # fmt: skip
+    p.add_argument("--val", nargs="+", default=None, metavar="DIR",
+                   help="its validation datasets (default: the recorded ones), for the "
+                   "temperature")  # fmt: skip
+    p.set_defaults(func=cmd_views)
 
     p = sub.add_parser("curves", help="training curves of runs as one PNG/JPEG figure")
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories or log.csv files")

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 from pathlib import Path
@@ -16,10 +17,15 @@ from typing import Any
 import torch
 
 from hd_gym.files import write_atomic
-from perception.bicnet import BICNet
-from perception.train import load_checkpoint
+from perception.bicnet import BICNet, check_views
+from perception.train import (
+    entropy_threshold,
+    load_checkpoint,
+    manifest_sha256,
+    validation_temperature,
+)
 
-__all__ = ["DEFAULT_CHECKPOINT", "export_checkpoint", "load_default"]
+__all__ = ["DEFAULT_CHECKPOINT", "export_checkpoint", "load_default", "with_views"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "bicnet_default.pt"
 
@@ -69,3 +75,86 @@ def load_default(device: str | torch.device = "cpu") -> tuple[BICNet, dict[str, 
             "incomplete (reinstall bennu-hd, or pass a checkpoint path explicitly)"
         )
     return load_checkpoint(DEFAULT_CHECKPOINT, device=device)
+
+
+def _recorded_datasets(meta: dict[str, Any], dirs: Any, key: str, src: Any) -> list[Any]:
+    """The datasets of ``dirs`` (default the run's ``config[key]``), each checked to be one the
+    run recorded under ``key`` (its manifest's sha256; the directory may have moved)."""
+    from hd_gym.dataset import Dataset
+
+    recorded_dirs = list((meta.get("config") or {}).get(key) or [])
+    dirs = list(dirs if dirs is not None else recorded_dirs)
+    if not dirs:
+        raise ValueError(f"{src} records no {key}: pass the run's datasets explicitly")
+    manifests = {str(Path(k).resolve()): v for k, v in (meta.get("manifests") or {}).items()}
+    allowed = {manifests[str(Path(d).resolve())] for d in recorded_dirs
+               if str(Path(d).resolve()) in manifests}  # fmt: skip
+    out = []
+    for d in dirs:
+        if not (Path(d) / "manifest.json").is_file():
+            raise ValueError(
+                f"{d} is not a dataset: {src} was made on its {key}; regenerate them from "
+                "their seeds (the run's command is in the checkpoint's provenance)"
+            )
+        if allowed and manifest_sha256(d) not in allowed:
+            raise ValueError(
+                f"{d} is not one of the {key} {src} was made on (no recorded manifest has its "
+                "sha256): pass those datasets, regenerated with the run's command if need be"
+            )
+        out.append(Dataset(d))
+    return out
+
+
+def with_views(
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    views: int,
+    *,
+    train_dirs: Any = None,
+    val_dirs: Any = None,
+) -> Path:
+    """Write ``src`` as a checkpoint that predicts with a ``views``-symmetry dihedral ensemble.
+
+    The weights are unchanged. What depends on how the model predicts is recomputed with the
+    new inference as training computes it: the entropy threshold (mean MC predictive entropy
+    over the run's ``threshold_images`` training images, same seed) and the temperature
+    (fitted on the validation datasets). ``train_dirs`` / ``val_dirs`` default to the run's
+    recorded ones and must match the manifests it recorded. ``provenance`` gains a line.
+    """
+    views = check_views(views)
+    model, meta = load_checkpoint(src)
+    raw = torch.load(src, map_location="cpu", weights_only=True)
+    cfg = meta.get("config") or {}
+    train = _recorded_datasets(meta, train_dirs, "train_dirs", src)
+    val = _recorded_datasets(meta, val_dirs, "val_dirs", src)
+    model.views = views
+    seed, samples = int(cfg.get("seed", 0)), int(cfg.get("mc_samples", 8))
+    condition = tuple(cfg.get("condition") or ())
+    threshold = entropy_threshold(model, train, samples=samples,
+                                  max_images=int(cfg.get("threshold_images", 64)), seed=seed,
+                                  condition=condition)  # fmt: skip
+    temperature = validation_temperature(
+        model, val, samples=samples, seed=seed, mode=cfg.get("label_mode"), condition=condition
+    )
+    src_sha = hashlib.sha256(Path(src).read_bytes()).hexdigest()
+    arch = dict(meta["arch"])
+    arch.pop("views", None)
+    if views != 1:
+        arch["views"] = views
+    note = (f"with_views({views}) of {Path(src).name} (sha256 {src_sha[:12]}): weights unchanged, "
+            "entropy threshold and temperature recomputed under that inference")  # fmt: skip
+    old = meta.get("provenance")
+    payload: dict[str, Any] = {
+        **raw,  # the weights as stored, bit for bit
+        "arch": arch,
+        "entropy_threshold": threshold,
+        "temperature": temperature,
+        "provenance": f"{old}\n{note}" if old else note,
+    }
+    for k in ("optimizer", "scheduler", "history"):
+        payload.pop(k, None)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    out = Path(dst)
+    write_atomic(out, buf.getvalue())
+    return out

@@ -6,6 +6,13 @@ drawn from a private :class:`torch.Generator`, so the same seed gives the same r
 global RNG is never touched. :func:`mc_predict_plain` is the reference: ``T`` full forward passes
 with the same masks. Both return an :class:`MCResult` with the mean probability of the safe class
 (class 1), the predictive entropy and the mutual information (BALD).
+
+Beyond the paper, ``views`` spreads the ``T`` passes over a dihedral test-time ensemble: pass
+``t`` sees the image under symmetry ``t mod V`` of :data:`DIHEDRAL` (flips, half and quarter
+turns), and its output is mapped back before the passes are pooled. The labels (slope and
+roughness) do not depend on the image's orientation, and training augments with the same
+symmetries, so each view is an equally valid reading of the frame; pooling them averages out
+what the network reads from the pixel grid's phase rather than from the terrain.
 """
 
 from __future__ import annotations
@@ -20,9 +27,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from perception.bicnet import BICNet, fold_batchnorm, mc_dropout
+from perception.bicnet import BICNet, check_views, fold_batchnorm, mc_dropout
 
 __all__ = [
+    "DIHEDRAL",
     "MCResult",
     "mc_predict",
     "mc_predict_plain",
@@ -164,6 +172,84 @@ def _summarise(logits: Tensor, samples: int, n: int, single: bool) -> MCResult:
     return MCResult(prob_safe=out[0], entropy=out[1], mutual_info=out[2], samples=samples)
 
 
+def _flip_w(x: Tensor) -> Tensor:
+    return x.flip(-1)
+
+
+def _flip_h(x: Tensor) -> Tensor:
+    return x.flip(-2)
+
+
+def _half_turn(x: Tensor) -> Tensor:
+    return x.flip(-2, -1)
+
+
+def _transpose(x: Tensor) -> Tensor:
+    return x.transpose(-2, -1)
+
+
+def _turn(x: Tensor) -> Tensor:
+    return torch.rot90(x, 1, (-2, -1))
+
+
+def _turn_back(x: Tensor) -> Tensor:
+    return torch.rot90(x, -1, (-2, -1))
+
+
+def _anti_transpose(x: Tensor) -> Tensor:
+    return x.transpose(-2, -1).flip(-2, -1)
+
+
+def _identity(x: Tensor) -> Tensor:
+    return x
+
+
+# The symmetries of a square as (name, forward, inverse) on the last two axes, ordered so that the
+# first 1, 2 and 4 form groups that keep an H x W image H x W (identity; a left-right flip; the
+# two flips and the half turn); the last four swap the axes and need a square image.
+DIHEDRAL: tuple[tuple[str, object, object], ...] = (
+    ("identity", _identity, _identity),
+    ("flip_w", _flip_w, _flip_w),
+    ("flip_h", _flip_h, _flip_h),
+    ("half_turn", _half_turn, _half_turn),
+    ("transpose", _transpose, _transpose),
+    ("quarter_turn", _turn, _turn_back),
+    ("three_quarter_turn", _turn_back, _turn),
+    ("anti_transpose", _anti_transpose, _anti_transpose),
+)
+
+
+def _resolve_views(model: BICNet, views: int | None, samples: int, shape: tuple[int, ...]) -> int:
+    """The number of dihedral views the ``samples`` passes use: ``views`` (default the model's),
+    at most ``samples``; ValueError when it needs a square image and ``shape`` is not."""
+    v = check_views(getattr(model, "views", 1) if views is None else views)
+    v = min(v, samples)
+    if v > 4 and shape[-1] != shape[-2]:
+        raise ValueError(
+            f"{v} dihedral views include quarter turns, which need a square image; got "
+            f"{shape[-2]} x {shape[-1]}: pass views=4 (flips and the half turn) or a square image"
+        )
+    return v
+
+
+def _view_batch(x: Tensor, views: int) -> Tensor:
+    """(N, C, H, W) -> (V*N, C, H, W): the batch under each of the first ``views`` symmetries."""
+    if views == 1:
+        return x
+    return torch.cat([fwd(x) for _, fwd, _ in DIHEDRAL[:views]])  # type: ignore[operator]
+
+
+def _unview(logits: Tensor, rounds: int, views: int, n: int, samples: int) -> Tensor:
+    """(R*V*N, K, H, W) logits, round-major then view-major, mapped back to the image's
+    orientation and returned as the first ``samples`` passes (pass ``t = r * V + v``),
+    sample-major (samples*N, K, H, W)."""
+    if views == 1:
+        return logits[: samples * n]
+    lg = logits.reshape(rounds, views, n, *logits.shape[1:])
+    back = torch.stack([inv(lg[:, j]) for j, (_, _, inv) in enumerate(DIHEDRAL[:views])], 1)  # type: ignore[operator]
+    return back.reshape(rounds * views * n, *logits.shape[1:])[: samples * n]
+
+
 # model -> (weights signature, batch-norm-folded copy); refreshed when any weight changes.
 _FOLDED: weakref.WeakKeyDictionary[BICNet, tuple[tuple, BICNet]] = weakref.WeakKeyDictionary()
 
@@ -220,6 +306,7 @@ def mc_predict(
     device: str | torch.device | None = None,
     channels_last: bool | None = None,
     fold_bn: bool = True,
+    views: int | None = None,
 ) -> MCResult:
     """MC-dropout prediction with the deterministic prefix computed once.
 
@@ -233,12 +320,21 @@ def mc_predict(
     ``fold_bn`` runs a cached copy with batch norm folded into the convs
     (:func:`perception.bicnet.fold_batchnorm`; rebuilt when the weights change). The model's
     train/eval modes are restored afterwards.
+
+    ``views`` (default ``model.views``, 1 for the paper's inference) spreads the passes over that
+    many :data:`DIHEDRAL` symmetries (pass ``t`` on view ``t mod V``; at most ``samples`` views;
+    8 need a square image), each pass's output mapped back before pooling. The prefix runs once
+    per view, stacked in one call; the number of remainder passes is still ``samples``. With one
+    view the masks, and so the result, are exactly those of the paper's inference.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
-    masks = [m.to(dev) for m in _sample_masks(model, samples, n, seed)]
+    v = _resolve_views(model, views, samples, tuple(x.shape))
+    rounds = -(-samples // v)
+    x = _view_batch(x, v)
+    masks = [m.to(dev) for m in _sample_masks(model, rounds, v * n, seed)]
     cl = _use_channels_last(dev, x.shape[-2:]) if channels_last is None else channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
     model.to(dev)
@@ -246,16 +342,17 @@ def mc_predict(
         model = _folded(model)
     with mc_dropout(model), torch.inference_mode():
         state = model.prefix(x.to(dev).contiguous(memory_format=fmt)).to(memory_format=fmt)
-        chunk = _chunk_size(batch_samples, samples, n * x.shape[-2] * x.shape[-1])
+        nv = v * n
+        chunk = _chunk_size(batch_samples, rounds, nv * x.shape[-2] * x.shape[-1])
         reps = state.repeat(chunk) if chunk > 1 else state
         parts = []
-        for t0 in range(0, samples, chunk):
-            t1 = min(t0 + chunk, samples)
+        for t0 in range(0, rounds, chunk):
+            t1 = min(t0 + chunk, rounds)
             st = reps if t1 - t0 == chunk else state.repeat(t1 - t0)
-            with _masks_set(model, [m[t0:t1].reshape((t1 - t0) * n, -1) for m in masks]):
+            with _masks_set(model, [m[t0:t1].reshape((t1 - t0) * nv, -1) for m in masks]):
                 parts.append(model.remainder(st))
         logits = torch.cat(parts) if len(parts) > 1 else parts[0]
-        return _summarise(logits, samples, n, single)
+        return _summarise(_unview(logits, rounds, v, n, samples), samples, n, single)
 
 
 def mc_predict_plain(
@@ -265,26 +362,33 @@ def mc_predict_plain(
     seed: int | None = None,
     *,
     device: str | torch.device | None = None,
+    views: int | None = None,
 ) -> MCResult:
     """Reference MC dropout: ``samples`` full forward passes, masks as in :func:`mc_predict`.
 
     Same arguments as :func:`mc_predict`; no prefix reuse, batching, channels_last or batch-norm
-    folding, so for the same ``seed`` the two agree to float rounding.
+    folding, so for the same ``seed`` the two agree to float rounding. With ``views``, pass ``t``
+    is one forward pass of the image under symmetry ``t mod V``, mapped back, one at a time.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
-    masks = [m.to(dev) for m in _sample_masks(model, samples, n, seed)]
+    v = _resolve_views(model, views, samples, tuple(x.shape))
+    rounds = -(-samples // v)
+    # the masks of mc_predict: per round, one row per (view, image), view-major
+    masks = [m.to(dev) for m in _sample_masks(model, rounds, v * n, seed)]
     model.to(dev)
     x = x.to(dev)
     with mc_dropout(model), torch.inference_mode():
         parts = []
         for t in range(samples):
-            with _masks_set(model, [m[t] for m in masks]):
-                out = model(x)
+            r, j = divmod(t, v)
+            _, fwd, inv = DIHEDRAL[j]
+            with _masks_set(model, [m[r, j * n : (j + 1) * n] for m in masks]):
+                out = model(fwd(x))  # type: ignore[operator]
             assert isinstance(out, Tensor)
-            parts.append(out)
+            parts.append(inv(out))  # type: ignore[operator]
         return _summarise(torch.cat(parts), samples, n, single)
 
 
@@ -335,6 +439,7 @@ def mc_predict_tiled(
     stride: int | None = None,
     centre: bool = True,
     device: str | torch.device | None = None,
+    views: int | None = None,
 ) -> MCResult:
     """MC dropout over a large image as ``window`` x ``window`` tiles, blended.
 
@@ -347,7 +452,7 @@ def mc_predict_tiled(
     per-pass entropy are weighted means, ``entropy`` is the entropy of the pooled mean and
     ``mutual_info`` their difference (the BALD score of the pooled ensemble). Tile ``k`` draws
     its masks from ``(seed, k)``; when one tile covers the image this is :func:`mc_predict`
-    of it with ``seed``.
+    of it with ``seed``. ``views`` is passed on to :func:`mc_predict` for every tile.
     """
     img = np.asarray(image)
     if img.ndim not in (2, 3):
@@ -359,7 +464,7 @@ def mc_predict_tiled(
     tiles = [(y, x) for y in tile_origins(h, window, stride, centre)
              for x in tile_origins(w, window, stride, centre)]  # fmt: skip
     if len(tiles) == 1:
-        return mc_predict(model, img, samples=samples, seed=seed, device=device)
+        return mc_predict(model, img, samples=samples, seed=seed, device=device, views=views)
     wt = tile_weight(window, stride)
     w2 = wt[:, None] * wt[None, :]
     acc_w, acc_p, acc_e = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
@@ -370,7 +475,7 @@ def mc_predict_tiled(
             else int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0])
         )
         r = mc_predict(model, img[y : y + window, x : x + window], samples=samples, seed=s,
-                       device=device)  # fmt: skip
+                       device=device, views=views)  # fmt: skip
         sl = (slice(y, y + window), slice(x, x + window))
         acc_w[sl] += w2
         acc_p[sl] += w2 * r.prob_safe

@@ -27,9 +27,14 @@ def _load(checkpoint: str) -> tuple[Any, dict[str, Any]]:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Evaluate a checkpoint on one labelled dataset; JSON/Markdown/plots into --out."""
+    from hd_gym.dataset import Dataset
+    from perception.default import check_look
     from perception.evaluate import evaluate, write_report
 
     model, meta = _load(args.checkpoint)
+    ds = Dataset(args.data)
+    check_look(meta, ds.manifest.get("look", "legacy"), f"the dataset {args.data}",
+               origin=f"checkpoint {args.checkpoint}")  # fmt: skip
     threshold = args.threshold if args.threshold is not None else meta.get("entropy_threshold")
     if threshold is None:
         raise ValueError(

@@ -19,13 +19,14 @@ import torch
 from hd_gym.files import write_atomic
 from perception.bicnet import BICNet, check_views
 from perception.train import (
+    dataset_looks,
     entropy_threshold,
     load_checkpoint,
     manifest_sha256,
     validation_temperature,
 )
 
-__all__ = ["DEFAULT_CHECKPOINT", "export_checkpoint", "load_default", "with_views"]
+__all__ = ["DEFAULT_CHECKPOINT", "check_look", "export_checkpoint", "load_default", "with_views"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "bicnet_default.pt"
 
@@ -77,6 +78,20 @@ def load_default(device: str | torch.device = "cpu") -> tuple[BICNet, dict[str, 
     return load_checkpoint(DEFAULT_CHECKPOINT, device=device)
 
 
+def check_look(meta: dict[str, Any], look: str, what: str, origin: str = "the checkpoint") -> None:
+    """ValueError when the checkpoint of ``meta`` records the looks it was trained on
+    (``looks``) and ``look``, the look of the frames it is about to read (``what``), is not one of
+    them: a model reads the look it learnt (an ``ocams`` model scores 0.41 AUROC on legacy frames).
+    Checkpoints that record no looks (written before they did) are not checked."""
+    looks = meta.get("looks")
+    if looks and str(look) not in looks:
+        raise ValueError(
+            f"{origin} was trained on {'/'.join(looks)} renders but {what} is rendered in the "
+            f"{look!r} look; pass a checkpoint trained on {look!r} renders, or render in the "
+            f"{looks[0]!r} look (look={looks[0]!r}, `--look {looks[0]}`)"
+        )
+
+
 def _recorded_datasets(meta: dict[str, Any], dirs: Any, key: str, src: Any) -> list[Any]:
     """The datasets of ``dirs`` (default the run's ``config[key]``), each checked to be one the
     run recorded under ``key`` (its manifest's sha256; the directory may have moved)."""
@@ -119,7 +134,8 @@ def with_views(
     new inference as training computes it: the entropy threshold (mean MC predictive entropy
     over the run's ``threshold_images`` training images, same seed) and the temperature
     (fitted on the validation datasets). ``train_dirs`` / ``val_dirs`` default to the run's
-    recorded ones and must match the manifests it recorded. ``provenance`` gains a line.
+    recorded ones and must match the manifests it recorded. ``provenance`` gains a line;
+    ``looks`` is filled from the training datasets where the checkpoint lacks it.
     """
     views = check_views(views)
     model, meta = load_checkpoint(src)
@@ -146,6 +162,7 @@ def with_views(
     old = meta.get("provenance")
     payload: dict[str, Any] = {
         **raw,  # the weights as stored, bit for bit
+        "looks": meta.get("looks") or dataset_looks(train),
         "arch": arch,
         "entropy_threshold": threshold,
         "temperature": temperature,

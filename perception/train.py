@@ -55,6 +55,7 @@ __all__ = [
     "augment_batch",
     "augment_with_targets",
     "checkpoint_meta",
+    "dataset_looks",
     "load_checkpoint",
     "manifest_sha256",
     "train",
@@ -355,6 +356,12 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
 def manifest_sha256(dataset_dir: str | os.PathLike[str]) -> str:
     """The sha256 of a dataset's ``manifest.json``, as recorded in checkpoints."""
     return _sha256(Path(dataset_dir) / "manifest.json")
+
+
+def dataset_looks(datasets: Sequence[Dataset]) -> list[str]:
+    """The sorted looks the datasets were rendered in (``legacy`` where a manifest has none),
+    recorded in checkpoints as ``looks``: a model reads the look it was trained on."""
+    return sorted({str(d.manifest.get("look", "legacy")) for d in datasets})
 
 
 def _manifest_hashes(datasets: Sequence[Dataset]) -> dict[str, str]:
@@ -807,6 +814,7 @@ def _train(
             "history": history,
             "manifests": hashes,
             "mode": train_ds[0].mode,
+            "looks": dataset_looks(train_ds),
             "entropy_threshold": threshold,
             "torch_version": str(torch.__version__),
         }

@@ -104,11 +104,15 @@ def resolve_device(device: str) -> str:
     return device
 
 
-_MODELS: dict[tuple[str, float | None, str], tuple[Any, float]] = {}
+_MODELS: dict[tuple[str, float | None, str], tuple[Any, float, dict[str, Any], str]] = {}
 
 
-def load_model(checkpoint: str | None, device: str) -> tuple[Any, float]:
+def load_model(checkpoint: str | None, device: str, look: str | None = None) -> tuple[Any, float]:
     """BICNet and its entropy threshold: the shipped default (None) or a checkpoint path.
+
+    ``look``: the look of the frames the model will read; ValueError when the checkpoint
+    records the looks it was trained on and this is not one of them
+    (:func:`perception.default.check_look`).
 
     Models are cached per process by (path, modification time, device): envs in one process
     share one read-only model (MC dropout never changes weights); every process loads its own.
@@ -126,10 +130,15 @@ def load_model(checkpoint: str | None, device: str) -> tuple[Any, float]:
     key = (os.path.abspath(path), mtime, device)
     if key not in _MODELS:
         _MODELS[key] = _load_model(checkpoint, device)
-    return _MODELS[key]
+    model, thr, meta, origin = _MODELS[key]
+    if look is not None:
+        from perception.default import check_look
+
+        check_look(meta, look, "this env's frames (config look)", origin=origin)
+    return model, thr
 
 
-def _load_model(checkpoint: str | None, device: str) -> tuple[Any, float]:
+def _load_model(checkpoint: str | None, device: str) -> tuple[Any, float, dict[str, Any], str]:
     from pathlib import Path
 
     if checkpoint is None:
@@ -161,7 +170,7 @@ def _load_model(checkpoint: str | None, device: str) -> tuple[Any, float]:
             "training or export a finished run"
         )
     model.eval()
-    return model, float(thr)
+    return model, float(thr), meta, origin
 
 
 @dataclass
@@ -209,7 +218,8 @@ class LiveSource:
                 import torch
 
                 torch.set_num_threads(int(self.config["torch_threads"]))
-            self._model, thr = load_model(self.config["checkpoint"], self.device)
+            self._model, thr = load_model(self.config["checkpoint"], self.device,
+                                          look=self.config.get("look", "legacy"))  # fmt: skip
             if self._threshold is None:
                 self._threshold = thr
 

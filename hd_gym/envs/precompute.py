@@ -680,7 +680,7 @@ def precompute(
     cfg = ReplayConfig.from_config(config)
     cfg.lattice  # noqa: B018 - raises ValueError for a config without a store lattice
     sha = checkpoint_sha256(cfg.checkpoint)
-    _, threshold = load_model(cfg.checkpoint, "cpu")
+    _, threshold = load_model(cfg.checkpoint, "cpu", look=cfg.look)
     arguments = {"sites": site_list, "scenes_per_site": int(scenes_per_site), "seed": int(seed),
                  "split": None if split is None else str(split).strip().lower()}  # fmt: skip
     stored = cfg.store_dict(sha, threshold)

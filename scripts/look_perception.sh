@@ -14,7 +14,8 @@
 # more epochs. On this 2-core CPU: ~6 min of rendering and 79 min of training (60 epochs of
 # 720 frames, 58-91 s an epoch, alone). With SANDPIPER=1 it then renders Sandpiper (seed 0, 240
 # frames, the legacy test set's poses) in the same look and reports the run on it, once.
-# With SHIP=1 it writes perception/weights/bicnet_ocams_lr3e-3.pt from best.pt.
+# With SHIP=1 it writes perception/weights/bicnet_ocams_lr3e-3.pt from best.pt, predicting with
+# 8 dihedral views (chosen on validation: scripts/views_screen.py, docs/training.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin/bennu-hd}
@@ -45,4 +46,8 @@ if [ -n "${SHIP:-}" ]; then  # the packaged candidate (not the default: it reads
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
     "$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_ocams_lr3e-3.pt \
         --provenance "bash scripts/look_perception.sh (commit $commit): the candidate regime (hires, lr 3e-3, dropout 0.1) on NKO datasets rendered with --look ocams, best.pt by validation AUROC on their held-out seeds; reads ocams-look frames only"
+    "$BIN" views perception/weights/bicnet_ocams_lr3e-3.pt --views 8 \
+        --out perception/weights/bicnet_ocams_lr3e-3.pt \
+        --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
+        --val "$DATA/nightingale_val" "$DATA/kingfisher_val" "$DATA/osprey_val"
 fi

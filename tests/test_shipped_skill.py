@@ -86,7 +86,8 @@ def test_a_random_official_bicnet_fails_its_bar(frames, seed: int) -> None:
 # The candidate trained on `ocams`-look renders (scripts/look_perception.sh,
 # docs/training.md "The renders' look"): 0.864 on these 6 frames rendered in its own look, 0.52
 # on their legacy renders (0.41 on the legacy validation frames), so it is held to the
-# default's bar on frames of its look. It is not meant for legacy frames.
+# default's bar on frames of its look. It is not meant for legacy frames, and says so: it records
+# its look, and predicts with the 8 dihedral views chosen on validation.
 OCAMS = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_ocams_lr3e-3.pt"
 
 
@@ -97,7 +98,7 @@ def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames) -> None:
     model, meta = load_checkpoint(OCAMS)
-    assert model.head == "hires"
+    assert model.head == "hires" and model.views == 8 and meta["looks"] == ["ocams"]
     got = _auroc(model, ocams_frames)
     assert got >= SKILL_AUROC, (got, meta.get("provenance"))
     # the same poses and labels: the look changes the image only

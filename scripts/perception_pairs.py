@@ -7,7 +7,8 @@ For every agent in both: the safe-landing rate under each, and the paired differ
 with a 95 % bootstrap interval over scenes (the scene's mean difference over its episodes,
 resampled by scene, as `bennu-hd benchmark` does within one run). Also the share of landings
 aimed at targets that BICNet called safe with uncertainty (P > 0.5 and entropy under the
-checkpoint's threshold), and how many of those landed safe.
+checkpoint's threshold), and how many of those landed safe. ``--sun-bins`` adds each agent's
+safe-landing rate by the scene's sun incidence.
 
     python scripts/perception_pairs.py A.json B.json --names default,ocams --out pairs.md
 """
@@ -39,6 +40,8 @@ def main() -> None:
     ap.add_argument("--names", default="A,B", help="labels of the two, comma-separated")
     ap.add_argument("--out", type=Path, required=True, help="Markdown table (a .json beside it)")
     ap.add_argument("--boot", type=int, default=10000, help="bootstrap replicates over scenes")
+    ap.add_argument("--sun-bins", type=float, nargs="*", default=(), metavar="DEG",
+                    help="inner sun-bin edges (deg), e.g. 50 70")  # fmt: skip
     args = ap.parse_args()
     na, nb = args.names.split(",")
     runs = [json.loads(p.read_text()) for p in (args.a, args.b)]
@@ -74,7 +77,8 @@ def main() -> None:
     lines = [
         f"# Perception {nb} against {na}: the same agents, scenes and episodes ({split} split)",
         "",
-        f"`python scripts/perception_pairs.py {args.a} {args.b} --names {args.names}`",
+        f"`python scripts/perception_pairs.py {args.a} {args.b} --names {args.names}"
+        + (f" --sun-bins {' '.join(f'{v:g}' for v in args.sun_bins)}`" if args.sun_bins else "`"),
         "",
         f"{rows[0]['scenes']} scenes x {rows[0]['episodes'] // rows[0]['scenes']} episodes; "
         f"difference {nb} - {na} in points, 95 % bootstrap over scenes ({args.boot} replicates). "
@@ -93,6 +97,27 @@ def main() -> None:
             f"{r['called'][0]:.1f} / {r['called'][1]:.1f} | "
             f"{r['called_safe'][0]:.1f} / {r['called_safe'][1]:.1f} |"
         )
+    if args.sun_bins:
+        edges = [0.0, *args.sun_bins, 90.0]
+        bins = list(zip(edges[:-1], edges[1:], strict=True))
+        lines += ["", f"Safe landing % by the scene's sun incidence, {na} / {nb}:", "",
+                  "| agent | " + " | ".join(f"sun {lo:g}-{hi:g} deg" for lo, hi in bins) + " |",
+                  "|---|" + "---|" * len(bins)]  # fmt: skip
+        for agent in agents:
+            cells = []
+            for lo, hi in bins:
+                pair = []
+                for run in runs:
+                    rec = run["episode_records"][agent]
+                    sun = np.array(rec["sun_incidence_deg"], dtype=float)
+                    safe = np.array(rec["landed_safe"], dtype=float)
+                    m = (sun >= lo) & (sun < hi)
+                    pair.append(f"{100 * safe[m].mean():.1f}" if m.any() else "-")
+                n_ep = int(((np.array(runs[0]["episode_records"][agent]["sun_incidence_deg"])
+                             >= lo) & (np.array(runs[0]["episode_records"][agent][
+                                 "sun_incidence_deg"]) < hi)).sum())  # fmt: skip
+                cells.append(f"{pair[0]} / {pair[1]} (n={n_ep})")
+            lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(args.out, ("\n".join(lines) + "\n").encode())
     write_atomic(args.out.with_suffix(".json"), json.dumps(

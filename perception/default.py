@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 from pathlib import Path
@@ -19,6 +18,7 @@ import torch
 from hd_gym.files import write_atomic
 from perception.bicnet import BICNet, check_views
 from perception.train import (
+    _sha256,
     dataset_looks,
     entropy_threshold,
     load_checkpoint,
@@ -152,7 +152,7 @@ def with_views(
     temperature = validation_temperature(
         model, val, samples=samples, seed=seed, mode=cfg.get("label_mode"), condition=condition
     )
-    src_sha = hashlib.sha256(Path(src).read_bytes()).hexdigest()
+    src_sha = _sha256(Path(src))
     arch = dict(meta["arch"])
     arch.pop("views", None)
     if views != 1:

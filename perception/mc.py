@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -207,7 +207,7 @@ def _identity(x: Tensor) -> Tensor:
 # The symmetries of a square as (name, forward, inverse) on the last two axes, ordered so that the
 # first 1, 2 and 4 form groups that keep an H x W image H x W (identity; a left-right flip; the
 # two flips and the half turn); the last four swap the axes and need a square image.
-DIHEDRAL: tuple[tuple[str, object, object], ...] = (
+DIHEDRAL: tuple[tuple[str, Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]], ...] = (
     ("identity", _identity, _identity),
     ("flip_w", _flip_w, _flip_w),
     ("flip_h", _flip_h, _flip_h),
@@ -222,7 +222,7 @@ DIHEDRAL: tuple[tuple[str, object, object], ...] = (
 def _resolve_views(model: BICNet, views: int | None, samples: int, shape: tuple[int, ...]) -> int:
     """The number of dihedral views the ``samples`` passes use: ``views`` (default the model's),
     at most ``samples``; ValueError when it needs a square image and ``shape`` is not."""
-    v = check_views(getattr(model, "views", 1) if views is None else views)
+    v = check_views(model.views if views is None else views)
     v = min(v, samples)
     if v > 4 and shape[-1] != shape[-2]:
         raise ValueError(
@@ -236,7 +236,7 @@ def _view_batch(x: Tensor, views: int) -> Tensor:
     """(N, C, H, W) -> (V*N, C, H, W): the batch under each of the first ``views`` symmetries."""
     if views == 1:
         return x
-    return torch.cat([fwd(x) for _, fwd, _ in DIHEDRAL[:views]])  # type: ignore[operator]
+    return torch.cat([fwd(x) for _, fwd, _ in DIHEDRAL[:views]])
 
 
 def _unview(logits: Tensor, rounds: int, views: int, n: int, samples: int) -> Tensor:
@@ -246,7 +246,7 @@ def _unview(logits: Tensor, rounds: int, views: int, n: int, samples: int) -> Te
     if views == 1:
         return logits[: samples * n]
     lg = logits.reshape(rounds, views, n, *logits.shape[1:])
-    back = torch.stack([inv(lg[:, j]) for j, (_, _, inv) in enumerate(DIHEDRAL[:views])], 1)  # type: ignore[operator]
+    back = torch.stack([inv(lg[:, j]) for j, (_, _, inv) in enumerate(DIHEDRAL[:views])], 1)
     return back.reshape(rounds * views * n, *logits.shape[1:])[: samples * n]
 
 
@@ -386,9 +386,9 @@ def mc_predict_plain(
             r, j = divmod(t, v)
             _, fwd, inv = DIHEDRAL[j]
             with _masks_set(model, [m[r, j * n : (j + 1) * n] for m in masks]):
-                out = model(fwd(x))  # type: ignore[operator]
+                out = model(fwd(x))
             assert isinstance(out, Tensor)
-            parts.append(inv(out))  # type: ignore[operator]
+            parts.append(inv(out))
         return _summarise(torch.cat(parts), samples, n, single)
 
 

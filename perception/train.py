@@ -447,7 +447,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         **({"condition": list(model.condition)} if model.condition else {}),
         **({"aux_depth": True} if model.aux_depth else {}),
         **({"high_depth": model.high_depth} if model.high_depth else {}),
-        **({"views": model.views} if getattr(model, "views", 1) != 1 else {}),
+        **({"views": model.views} if model.views != 1 else {}),
     }
 
 

@@ -104,19 +104,14 @@ def main() -> None:
                   "| agent | " + " | ".join(f"sun {lo:g}-{hi:g} deg" for lo, hi in bins) + " |",
                   "|---|" + "---|" * len(bins)]  # fmt: skip
         for agent in agents:
+            recs = [run["episode_records"][agent] for run in runs]
+            sun = np.array(recs[0]["sun_incidence_deg"], dtype=float)  # same episodes in both
+            safe = [np.array(r["landed_safe"], dtype=float) for r in recs]
             cells = []
             for lo, hi in bins:
-                pair = []
-                for run in runs:
-                    rec = run["episode_records"][agent]
-                    sun = np.array(rec["sun_incidence_deg"], dtype=float)
-                    safe = np.array(rec["landed_safe"], dtype=float)
-                    m = (sun >= lo) & (sun < hi)
-                    pair.append(f"{100 * safe[m].mean():.1f}" if m.any() else "-")
-                n_ep = int(((np.array(runs[0]["episode_records"][agent]["sun_incidence_deg"])
-                             >= lo) & (np.array(runs[0]["episode_records"][agent][
-                                 "sun_incidence_deg"]) < hi)).sum())  # fmt: skip
-                cells.append(f"{pair[0]} / {pair[1]} (n={n_ep})")
+                m = (sun >= lo) & (sun < hi)
+                rates = [f"{100 * x[m].mean():.1f}" if m.any() else "-" for x in safe]
+                cells.append(f"{rates[0]} / {rates[1]} (n={int(m.sum())})")
             lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(args.out, ("\n".join(lines) + "\n").encode())

@@ -59,7 +59,8 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         from agents.rllib import train_rllib
 
         if (args.policy != "cells" or args.warm_start is not None or args.separate_value
-                or args.prior is not None or args.perception_shift is not None):  # fmt: skip
+                or args.prior is not None or args.perception_shift is not None
+                or args.residual_bound is not None):  # fmt: skip
             raise ValueError("rllib-ppo trains the cells policy (shared value features) without "
                              "a warm start, a prior or a perception shift")  # fmt: skip
         rl = train_rllib(
@@ -99,6 +100,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         extractor_kwargs={"state_conditioning": True} if args.state_conditioning else None,
         separate_value=args.separate_value,
         prior=args.prior,
+        residual_bound=args.residual_bound,
         perception_shift=args.perception_shift,
     )
     print(json.dumps(asdict(res), indent=2))
@@ -233,6 +235,14 @@ def add_parsers(subparsers: Any) -> None:
         metavar="AGENT",
         help="cells policy: a residual on this heuristic's cell scores (e.g. greedy-mean), "
         "which it starts as",
+    )
+    p.add_argument(
+        "--residual-bound",
+        type=float,
+        default=None,
+        metavar="B",
+        help="with --prior: bound the learnt residual to B logits (B tanh(r / B)), gain and "
+        "action head fixed, so the policy only re-ranks the heuristic's near-ties",
     )
     p.add_argument(
         "--perception-shift",

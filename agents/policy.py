@@ -128,6 +128,13 @@ class BennuCellScores(BaseFeaturesExtractor):
     ``gain x prior`` plus a learnt residual that starts at zero (``gain`` is learnt, from
     ``prior_gain``). Such a policy starts as the heuristic: its deterministic action is the
     heuristic's pick.
+
+    ``residual_bound=B`` (with a prior) keeps the policy near its heuristic wherever it is
+    flown: the residual enters as ``B tanh(r / B)``, the gain stays fixed at ``prior_gain``,
+    and :func:`init_cell_policy` freezes the identity action head. Every action logit is then
+    within ``B`` of ``prior_gain x prior``, so the deterministic pick is always a cell whose
+    prior score is within ``2 B / prior_gain`` of the best allowed one: a learnt re-ranking of
+    the heuristic's near-ties, which cannot drift to cells the heuristic rates far worse.
     """
 
     def __init__(
@@ -141,6 +148,7 @@ class BennuCellScores(BaseFeaturesExtractor):
         state_conditioning: bool = False,
         prior: str | None = None,
         prior_gain: float = 20.0,
+        residual_bound: float | None = None,
     ) -> None:
         keys, size, n_state = _inputs(observation_space, map_keys)
         if size % grid_size:
@@ -187,7 +195,18 @@ class BennuCellScores(BaseFeaturesExtractor):
             if not prior_gain > 0:
                 raise ValueError(f"prior_gain must be > 0, got {prior_gain}")
             self.prior_mix = nn.Sequential(nn.Conv2d(c + 1, c, 3, padding=1), nn.ReLU())
-            self.log_prior_gain = nn.Parameter(torch.tensor(math.log(prior_gain)))
+            log_gain = torch.tensor(math.log(prior_gain))
+            if residual_bound is None:
+                self.log_prior_gain = nn.Parameter(log_gain)
+            else:
+                self.register_buffer("log_prior_gain", log_gain)  # fixed: the bound's scale
+        if residual_bound is not None:
+            if prior is None:
+                raise ValueError("residual_bound bounds a residual: it needs a prior")
+            if isinstance(residual_bound, bool) or not 0 < float(residual_bound) < math.inf:
+                raise ValueError(f"residual_bound must be a finite number > 0, got "
+                                 f"{residual_bound!r}")  # fmt: skip
+        self.residual_bound = None if residual_bound is None else float(residual_bound)
         self.zero_init_()
 
     def zero_init_(self) -> None:
@@ -215,7 +234,11 @@ class BennuCellScores(BaseFeaturesExtractor):
             g = self.grid_size
             prior = observations[PRIOR_KEY].float().reshape(-1, 1, g, g)
             h = self.prior_mix(torch.cat([h, prior], dim=1))
-            scores = self.log_prior_gain.exp() * prior.flatten(1) + self.score(h).flatten(1)
+            residual = self.score(h).flatten(1)
+            if self.residual_bound is not None:
+                b = self.residual_bound
+                residual = b * torch.tanh(residual / b)
+            scores = self.log_prior_gain.exp() * prior.flatten(1) + residual
         parts = [scores, h.mean(dim=(2, 3))]
         if self.state_net is not None:
             parts.append(self.state_net(_compressed_state(observations)))
@@ -226,20 +249,25 @@ def init_cell_policy(model: Any, gain: float = 1.0) -> None:
     """Make a PPO model built with :class:`BennuCellScores` start from its cell scores.
 
     Sets the action head to ``gain`` x the identity on the first ``G*G`` features (zero
-    elsewhere, zero bias); the head stays trainable. Zeroes again what the extractors start
-    at zero (:meth:`BennuCellScores.zero_init_`), which SB3's orthogonal init had re-drawn.
+    elsewhere, zero bias); the head stays trainable, unless the extractor bounds its residual
+    (``residual_bound``): then the head is frozen, so the bound holds for the logits. Zeroes
+    again what the extractors start at zero (:meth:`BennuCellScores.zero_init_`), which SB3's
+    orthogonal init had re-drawn.
     """
     pol = model.policy
+    bounded = False
     for name in ("features_extractor", "pi_features_extractor", "vf_features_extractor"):
         ext = getattr(pol, name, None)
         if isinstance(ext, BennuCellScores):
             ext.zero_init_()
+            bounded |= ext.residual_bound is not None and name != "vf_features_extractor"
     net = model.policy.action_net
     n = net.out_features
     with torch.no_grad():
         net.weight.zero_()
         net.weight[:, :n] = gain * torch.eye(n)
         net.bias.zero_()
+    net.requires_grad_(not bounded)
 
 
 def policy_kwargs(

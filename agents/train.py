@@ -308,6 +308,7 @@ def train_policy(
     separate_value: bool = False,
     prior: str | None = None,
     prior_gain: float = 20.0,
+    residual_bound: float | None = None,
     perception_shift: tuple[float, float] | None = None,
 ) -> TrainResult:
     """Train ``algo`` for ``steps`` env steps on ``envs`` parallel envs; models under ``out``.
@@ -328,7 +329,8 @@ def train_policy(
     ``prior``: a heuristic (e.g. ``"greedy-mean"``) whose cell scores every env adds to its
     observations (:class:`agents.prior.PriorInObservation`) and the cells policy starts from,
     learning a residual on ``prior_gain`` x its scores; the saved model is flown by
-    :class:`agents.registry.SB3Agent`, which adds the scores itself.
+    :class:`agents.registry.SB3Agent`, which adds the scores itself. ``residual_bound=B``
+    bounds that residual to ``B`` logits (:class:`agents.policy.BennuCellScores`).
     ``perception_shift=(t, d)``: the training envs (not the evaluation env) re-draw the
     calibration of P(safe) every episode (:class:`agents.augment.PerceptionShift`).
     """
@@ -362,6 +364,10 @@ def train_policy(
         train_make = functools.partial(make_prior_env, prior, env_id, train_make)
         eval_make = functools.partial(make_prior_env, prior, env_id, eval_make)
         extractor_kwargs.update(prior=prior, prior_gain=float(prior_gain))
+        if residual_bound is not None:
+            extractor_kwargs.update(residual_bound=residual_bound)
+    elif residual_bound is not None:
+        raise ValueError("residual_bound bounds a residual: it needs a prior")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     train_kw, eval_kw = protocol_env_kwargs(env_kwargs, eval_env_kwargs, train_sites, eval_site,
@@ -443,6 +449,7 @@ def train_policy(
             "separate_value": bool(separate_value),
             "prior": prior,
             "prior_gain": float(prior_gain) if prior is not None else None,
+            "residual_bound": residual_bound,
             "perception_shift": list(perception_shift) if perception_shift else None,
             "warm_start": warm_start,
             "warm_start_steps": warm_start_steps if warm_start else 0,

@@ -77,6 +77,11 @@ def variants(counts: list[int], extras: bool, long_steps: int = 0,
             {"name": f"cells-warm-lcb-n{n}", "scenes": n, "warm_start": "lcb"},
             {"name": f"prior-lcb-warm-slow-n{n}", "scenes": n, "prior": "lcb",
              "warm_start": "lcb", "algo_kwargs": SLOW},
+            # the same with the residual bounded (B logits at the prior's gain of 20): it can
+            # re-rank lcb's near-ties (cells within 2 B / 20 of its best) and nothing else
+            *({"name": f"prior-lcb-bound{b:g}-warm-slow-n{n}", "scenes": n, "prior": "lcb",
+               "residual_bound": b, "warm_start": "lcb", "algo_kwargs": SLOW}
+              for b in (0.5, 2.0)),
         ]  # fmt: skip
     return out
 
@@ -123,6 +128,7 @@ def train(v: dict[str, Any], args: argparse.Namespace) -> Path:
             extractor_kwargs={"state_conditioning": True} if v.get("state_conditioning") else None,
             separate_value=bool(v.get("separate_value", False)),
             prior=v.get("prior"),
+            residual_bound=v.get("residual_bound"),
             perception_shift=v.get("perception_shift"),
             algo_kwargs=v.get("algo_kwargs"),
             progress=not args.no_progress,

@@ -1,0 +1,136 @@
+"""Two or more BICNet checkpoints on the same frames: AUROC of P(safe), paired by frame.
+
+Each ``--set NAME=DIR[,DIR...]`` is a group of labelled datasets (validation renders; the test
+site is never meant to be read here). Every checkpoint sees the same frames, the same 4,000
+labelled pixels a frame (seeded) and the same MC masks (frame ``k`` seeded with ``k``); for each
+set and checkpoint it reports the pooled AUROC of the MC-mean P(safe) for the safe label and,
+for every checkpoint after the first, its difference from the first with a 95 % bootstrap
+interval over frames (paired: the same resampled frames for both)::
+
+    python scripts/checkpoint_pairs.py \\
+        --checkpoints perception/weights/bicnet_hires_lr3e-3.pt \\
+            runs/hires/nko_sun80_lr3e-3/best.pt \\
+        --set "20-70=runs/data/nightingale_val,runs/data/kingfisher_val,runs/data/osprey_val" \\
+        --set "70-80=runs/data_sun80/nightingale_hisun,runs/data_sun80/kingfisher_hisun" \\
+        --out docs/results/sun80_pairs.md
+
+About 20 s per checkpoint and 32 frames on 2 cores at 256 px (T = 8, one view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from hd_gym.dataset import Dataset
+from hd_gym.files import write_atomic
+from perception.condition import model_input
+from perception.mc import mc_predict
+from perception.metrics import IGNORE_LABEL, auroc
+from perception.train import load_checkpoint
+
+
+def _parse_set(text: str) -> tuple[str, list[str]]:
+    name, sep, dirs = text.partition("=")
+    if not sep or not name or not dirs:
+        raise SystemExit(f"--set {text!r}: expected NAME=DIR[,DIR...]")
+    return name, [d for d in dirs.split(",") if d]
+
+
+def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray]:
+    """The frames of ``roots`` with the labelled pixels drawn from each (seeded, rng 0)."""
+    rng = np.random.default_rng(0)
+    frames, labels, frame_of = [], [], []
+    for root in roots:
+        ds = Dataset(root)
+        for i in range(len(ds)):
+            f = ds[i]
+            lab = f.labels[ds.mode].ravel()
+            idx = np.flatnonzero(lab != IGNORE_LABEL)
+            idx = rng.choice(idx, size=min(pixels, idx.size), replace=False)
+            frames.append((f, idx))
+            labels.append(lab[idx])
+            frame_of.append(np.full(idx.size, len(frames) - 1))
+    return frames, np.concatenate(labels), np.concatenate(frame_of)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoints", nargs="+", required=True, metavar="PT")
+    ap.add_argument("--set", action="append", required=True, metavar="NAME=DIRS", dest="sets")
+    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
+    ap.add_argument("--views", type=int, default=1, help="dihedral views (perception.mc)")
+    ap.add_argument("--samples", type=int, default=8, help="MC passes")
+    ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
+    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the frames")
+    args = ap.parse_args()
+    if len(args.checkpoints) < 2:
+        raise SystemExit("--checkpoints: give at least two (the first is the reference)")
+    sets = [_parse_set(s) for s in args.sets]
+    models = [load_checkpoint(c)[0] for c in args.checkpoints]
+
+    rows = []
+    for name, roots in sets:
+        frames, lab, fr = _sample(roots, args.pixels)
+        k = len(frames)
+        probs = []
+        for c, model in zip(args.checkpoints, models, strict=True):
+            p = [
+                mc_predict(
+                    model, model_input(model, f.image, f.metadata), args.samples, seed=j,
+                    views=args.views,
+                ).prob_safe.ravel()[idx]
+                for j, (f, idx) in enumerate(tqdm(frames, desc=f"{name}: {Path(c).name}"))
+            ]  # fmt: skip
+            probs.append(np.concatenate(p))
+        rows_of = [np.flatnonzero(fr == j) for j in range(k)]
+        boot = np.random.default_rng(1)
+        picks = [
+            np.concatenate([rows_of[j] for j in boot.integers(0, k, k)]) for _ in range(args.boot)
+        ]
+        base = auroc(probs[0], lab)
+        for c, p in zip(args.checkpoints, probs, strict=True):
+            a = auroc(p, lab)
+            row = {"set": name, "checkpoint": c, "frames": k, "auroc": a}
+            if p is not probs[0]:
+                d = [auroc(p[s], lab[s]) - auroc(probs[0][s], lab[s]) for s in picks]
+                row |= {"diff": a - base, "lo": float(np.percentile(d, 2.5)),
+                        "hi": float(np.percentile(d, 97.5))}  # fmt: skip
+            rows.append(row)
+
+    lines = [
+        "# Checkpoints on the same frames",
+        "",
+        "`python scripts/checkpoint_pairs.py --checkpoints "
+        + " ".join(args.checkpoints)
+        + "".join(f' --set "{n}={",".join(r)}"' for n, r in sets)
+        + f" --views {args.views}`",
+        "",
+        f"T = {args.samples} MC passes, {args.views} view(s), {args.pixels} labelled pixels a "
+        f"frame, pooled; differences against the first checkpoint with a 95 % bootstrap "
+        f"interval over frames ({args.boot} resamples, paired).",
+        "",
+        "| frames | checkpoint | AUROC of P(safe) | minus the first |",
+        "|---|---|---:|---|",
+    ]
+    for r in rows:
+        diff = f"{r['diff']:+.4f} [{r['lo']:+.4f}, {r['hi']:+.4f}]" if "diff" in r else ""
+        lines.append(
+            f"| {r['set']} ({r['frames']}) | `{r['checkpoint']}` | {r['auroc']:.4f} | {diff} |"
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, ("\n".join(lines) + "\n").encode())
+    write_atomic(out.with_suffix(".json"), json.dumps(
+        {"checkpoints": args.checkpoints, "sets": dict(sets), "views": args.views, "rows": rows},
+        indent=2,
+    ).encode())  # fmt: skip
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -56,6 +56,7 @@ __all__ = [
     "IGNORE_LABEL",
     "SafetyCounts",
     "auroc",
+    "auroc_difference_interval",
     "error_detection_auroc",
     "expected_calibration_error",
     "grid_ceiling",
@@ -344,6 +345,30 @@ def auroc(score: ArrayLike, label: ArrayLike) -> float:
         return math.nan
     rank_sum = float(_average_ranks(s)[safe].sum())
     return (rank_sum - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg)
+
+
+def auroc_difference_interval(
+    score_a: ArrayLike, score_b: ArrayLike, label: ArrayLike, frame: ArrayLike,
+    *, n_boot: int = 1000, seed: int = 1,
+) -> tuple[float, float]:  # fmt: skip
+    """95 % bootstrap interval of ``auroc(score_a) - auroc(score_b)`` over frames, paired.
+
+    ``frame`` gives each pixel's frame index (0 .. k-1); every resample draws k frames with
+    replacement (``numpy.random.default_rng(seed).integers(0, k, k)`` per resample) and pools
+    their pixels for both scores, so the two AUROCs always see the same pixels.
+    """
+    a, b = _as_float(score_a, "score_a"), _as_float(score_b, "score_b")
+    lab = _as_label(label)
+    fr = np.asarray(frame).ravel()
+    _check_shapes(score_a=a, score_b=b, label=lab, frame=fr)
+    k = int(fr.max()) + 1
+    rows_of = [np.flatnonzero(fr == j) for j in range(k)]
+    rng = np.random.default_rng(seed)
+    diffs = []
+    for _ in range(n_boot):
+        pick = np.concatenate([rows_of[j] for j in rng.integers(0, k, k)])
+        diffs.append(auroc(a[pick], lab[pick]) - auroc(b[pick], lab[pick]))
+    return float(np.percentile(diffs, 2.5)), float(np.percentile(diffs, 97.5))
 
 
 def error_detection_auroc(entropy: ArrayLike, pred_safe: ArrayLike, label: ArrayLike) -> float:

@@ -30,7 +30,7 @@ from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.condition import model_input
 from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, auroc
+from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
 from perception.train import load_checkpoint
 
 
@@ -87,19 +87,13 @@ def main() -> None:
                 for j, (f, idx) in enumerate(tqdm(frames, desc=f"{name}: {Path(c).name}"))
             ]  # fmt: skip
             probs.append(np.concatenate(p))
-        rows_of = [np.flatnonzero(fr == j) for j in range(k)]
-        boot = np.random.default_rng(1)
-        picks = [
-            np.concatenate([rows_of[j] for j in boot.integers(0, k, k)]) for _ in range(args.boot)
-        ]
         base = auroc(probs[0], lab)
         for c, p in zip(args.checkpoints, probs, strict=True):
             a = auroc(p, lab)
             row = {"set": name, "checkpoint": c, "frames": k, "auroc": a}
             if p is not probs[0]:
-                d = [auroc(p[s], lab[s]) - auroc(probs[0][s], lab[s]) for s in picks]
-                row |= {"diff": a - base, "lo": float(np.percentile(d, 2.5)),
-                        "hi": float(np.percentile(d, 97.5))}  # fmt: skip
+                lo, hi = auroc_difference_interval(p, probs[0], lab, fr, n_boot=args.boot)
+                row |= {"diff": a - base, "lo": lo, "hi": hi}
             rows.append(row)
 
     lines = [

@@ -26,7 +26,7 @@ from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.condition import model_input
 from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, auroc
+from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
 from perception.train import load_checkpoint
 
 VIEWS = (1, 2, 4, 8)
@@ -62,18 +62,19 @@ def main() -> None:
     lab = np.concatenate(labels)
     fr = np.concatenate(frame_of)
     p = {v: np.concatenate(x) for v, x in probs.items()}
-    rows_of = [np.flatnonzero(fr == j) for j in range(k)]
-    boot = np.random.default_rng(1)
-    picks = [np.concatenate([rows_of[j] for j in boot.integers(0, k, k)]) for _ in range(args.boot)]
     base = auroc(p[1], lab)
     rows = []
     for v in VIEWS:
         a = auroc(p[v], lab)
-        gains = [auroc(p[v][s], lab[s]) - auroc(p[1][s], lab[s]) for s in picks] if v > 1 else [0.0]
+        lo, hi = (
+            auroc_difference_interval(p[v], p[1], lab, fr, n_boot=args.boot)
+            if v > 1
+            else (0.0, 0.0)
+        )
         rows.append({
             "views": v, "auroc": a, "gain": a - base,
-            "gain_lo": float(np.percentile(gains, 2.5)),
-            "gain_hi": float(np.percentile(gains, 97.5)),
+            "gain_lo": lo,
+            "gain_hi": hi,
         })  # fmt: skip
     lines = [
         f"# Dihedral views on validation: `{args.checkpoint}`",

@@ -422,3 +422,25 @@ def test_other_metrics_bad_input() -> None:
         pavpu(pred, np.zeros(3), label, math.nan)
     with pytest.raises(ValueError, match="batch axis"):
         per_image_counts(np.bool_(True), np.uint8(1))
+
+
+def test_auroc_difference_interval_is_paired_over_frames() -> None:
+    from perception.metrics import auroc, auroc_difference_interval
+
+    rng = np.random.default_rng(0)
+    frame = np.repeat(np.arange(12), 50)
+    label = rng.integers(0, 2, frame.size).astype(np.uint8)
+    noisy = rng.random(frame.size)
+    # a score against itself: every resample's difference is exactly 0
+    assert auroc_difference_interval(noisy, noisy, label, frame, n_boot=50) == (0.0, 0.0)
+    # one frame: every resample is that frame, so the interval is the point difference
+    one = np.zeros(frame.size, int)
+    good = label + 0.5 * noisy
+    d = auroc(good, label) - auroc(noisy, label)
+    lo, hi = auroc_difference_interval(good, noisy, label, one, n_boot=20)
+    assert lo == pytest.approx(d) and hi == pytest.approx(d)
+    # a score that ranks every pixel right beats noise in every resample
+    lo, hi = auroc_difference_interval(label.astype(float), noisy, label, frame, n_boot=200)
+    assert 0.3 < lo <= hi <= 0.7
+    with pytest.raises(ValueError):
+        auroc_difference_interval(noisy, noisy[:-1], label, frame)

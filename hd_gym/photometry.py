@@ -166,19 +166,24 @@ def shade(
     return out
 
 
+def exposure_gain(iof: np.ndarray, lit: np.ndarray, phot: Photometry) -> float:
+    """DN per unit I/F: ``phot.gain``, or the automatic exposure that maps the
+    ``exposure_percentile`` of the lit pixels to ``exposure_target``."""
+    if phot.gain is not None:
+        return phot.gain
+    lit_values = iof[lit & np.isfinite(iof) & (iof > 0)]
+    if not lit_values.size:
+        return 1.0
+    # a fixed stride subsample keeps the percentile exact enough and deterministic
+    sample = lit_values[:: max(1, lit_values.size // 65_536)]
+    return phot.exposure_target / float(np.percentile(sample, phot.exposure_percentile))
+
+
 def expose(
     iof: np.ndarray, lit: np.ndarray, phot: Photometry, rng: np.random.Generator | None
 ) -> tuple[np.ndarray, float]:
     """8-bit image from I/F (NaN/0 for sky and shadow); returns (image, gain used)."""
-    lit_values = iof[lit & np.isfinite(iof) & (iof > 0)]
-    if phot.gain is not None:
-        gain = phot.gain
-    elif lit_values.size:
-        # a fixed stride subsample keeps the percentile exact enough and deterministic
-        sample = lit_values[:: max(1, lit_values.size // 65_536)]
-        gain = phot.exposure_target / float(np.percentile(sample, phot.exposure_percentile))
-    else:
-        gain = 1.0
+    gain = exposure_gain(iof, lit, phot)
     dn = np.nan_to_num(iof, nan=0.0) * gain
     if phot.psf_sigma_px > 0:  # the optics blur radiance, before the detector's response
         dn = ndimage.gaussian_filter(dn.astype(np.float32), phot.psf_sigma_px, mode="nearest")
@@ -195,6 +200,66 @@ def expose(
         sigma = np.sqrt(electrons + phot.read_noise_e**2)
         dn = (electrons + sigma * rng.standard_normal(dn.shape, dtype=np.float32)) / e_per_dn
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8), float(gain)
+
+
+def expose_linear(
+    iof: np.ndarray, lit: np.ndarray, phot: Photometry, rng: np.random.Generator | None
+) -> np.ndarray:
+    """Float DN of a linear detector, before any tone curve and quantisation.
+
+    The gain, PSF and dark floor of :func:`expose`, then shot and read noise on the linear
+    signal (unclipped above 255: a later :class:`ResponseCurve` decides the range);
+    ``phot.gamma`` is not applied. NaN where ``iof`` is NaN (no surface in the pixel)."""
+    dn = np.nan_to_num(iof, nan=0.0).astype(np.float32) * np.float32(exposure_gain(iof, lit, phot))
+    if phot.psf_sigma_px > 0:
+        dn = ndimage.gaussian_filter(dn, phot.psf_sigma_px, mode="nearest")
+    dn = dn + np.float32(phot.bias_dn)
+    if phot.noise and rng is not None:
+        e_per_dn = phot.full_well_e / 255.0
+        electrons = np.clip(dn, 0, None) * e_per_dn
+        sigma = np.sqrt(electrons + phot.read_noise_e**2)
+        dn = (electrons + sigma * rng.standard_normal(dn.shape, dtype=np.float32)) / e_per_dn
+    return np.where(np.isfinite(iof), dn, np.float32(np.nan))
+
+
+@dataclass(frozen=True)
+class ResponseCurve:
+    """A monotone tone curve, piecewise linear between knots: linear DN -> output DN."""
+
+    x: tuple[float, ...]
+    y: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        x, y = np.asarray(self.x, float), np.asarray(self.y, float)
+        if x.ndim != 1 or x.shape != y.shape or len(x) < 2:
+            raise ValueError("a response curve needs two or more (x, y) knots of equal count")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise ValueError("response curve knots must be finite")
+        if np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
+            raise ValueError("a response curve must have increasing x and non-decreasing y")
+
+    def __call__(self, dn: np.ndarray) -> np.ndarray:
+        """8-bit image: ``dn`` through the curve (flat beyond the end knots), 0 where NaN."""
+        finite = np.isfinite(dn)
+        out = np.interp(np.where(finite, dn, 0.0), self.x, self.y)
+        return np.clip(np.rint(np.where(finite, out, 0.0)), 0, 255).astype(np.uint8)
+
+
+def matched_response(rendered: list[np.ndarray], target: np.ndarray,
+                     levels: int = 2001) -> ResponseCurve:  # fmt: skip
+    """The curve that carries the pooled finite values of ``rendered`` onto the grey levels
+    of ``target`` (histogram matching): the q-quantile of one maps to the q-quantile of the
+    other at ``levels`` equally spaced q, linear between them."""
+    if levels < 2:
+        raise ValueError(f"levels must be >= 2, got {levels}")
+    pool = np.concatenate([np.asarray(r, np.float64)[np.isfinite(r)].ravel() for r in rendered])
+    if pool.size < 2 or np.ptp(pool) == 0:
+        raise ValueError("the rendered values must hold two or more distinct finite values")
+    u = np.linspace(0.0, 1.0, levels)
+    x = np.quantile(pool, u)
+    y = np.quantile(np.asarray(target, np.float64).ravel(), u)
+    keep = np.concatenate([[True], np.diff(x) > 0])  # tied quantiles: keep the first knot
+    return ResponseCurve(tuple(x[keep].tolist()), tuple(y[keep].tolist()))
 
 
 @njit(fastmath=True, cache=True, inline="always")

@@ -22,7 +22,8 @@ frame, sun ``--sun``, default 20-80 deg, the `ocams` relief):
    each site's labelled pixels (slope & roughness, the 35 cm lander).
 
 Beside the geometry rungs, a few rows change the albedo alone (``albedo-*``), which moves
-no label, so their safe fraction is the presets'. ``--sun LO HI`` renders another sun band;
+no label, so their safe fraction is the presets', and one (``sfd2.9-emb0.2-x2``) takes the
+densest boulders with the ponds kept. ``--sun LO HI`` renders another sun band;
 the report lists every band measured in OUT, and the figure draws the geometry rungs of each
 band as a line (classifier against the mean safe fraction).
 
@@ -97,6 +98,12 @@ LADDER |= {
     "albedo-families": FAMILIES,
     "albedo-both": DARK_FINES | FAMILIES,
     "sfd2.9-emb0.2-noponds-x2-albedo": LADDER["sfd2.9-emb0.2-noponds-x2"] | DARK_FINES | FAMILIES,
+    # the densest boulders with the ponds kept: how much of the safe ground the ponds hold
+    "sfd2.9-emb0.2-x2": {
+        "boulder_sfd_index_small": 2.9,
+        "embedding_d_m": 0.2,
+        "boulder_density_gt1m*": 2.0,
+    },  # fmt: skip
 }
 SENSOR_GRID = {
     "gamma": [0.45, 0.55, 0.65, 0.8, 1.0],

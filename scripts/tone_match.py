@@ -8,20 +8,22 @@ group that still separates renders from real frames. This script asks whether an
 response could close that gap, and what is left when it does. For each geometry of the
 frontier's ladder (the same renders: sites, frames, seed, sun band, the `ocams` relief):
 
-1. expose each frame linearly (the exposure percentile, PSF, dark floor and the detector's
-   shot and read noise of ``OCAMS_PHOTOMETRY``, gamma 1), in floating point;
-2. fit one monotone curve on **real A alone**: the quantile map that carries the pooled
-   surface pixels of the rendered frames onto the grey levels of real A (2,001 quantiles,
-   linear between them), and apply it to every frame, then quantise. It stands for a ground
-   processing stretch of unknown form, and it is the most any fixed per-pixel response can
-   do to the histogram;
-3. report the classifier of ``bennu-hd realism`` over rendered splits 0-4, **A->B apart**:
-   A->B fits the classifier on real A and scores it on real B, which the curve never saw.
-   B->A scores on real A, the curve's own target, so it is reported but contaminated; their
-   mean is not the figure here.
+1. expose each frame linearly (``photometry.expose_linear``: the exposure percentile, PSF,
+   dark floor and the detector's shot and read noise of ``OCAMS_PHOTOMETRY``, gamma 1);
+2. fit one monotone curve on **one real frame** (``--fit-on A B``, one fit each): the
+   quantile map that carries the pooled surface pixels of the rendered frames onto that
+   frame's grey levels (``photometry.matched_response``, 2,001 quantiles), applied to every
+   frame, then quantised. It stands for a ground processing stretch of unknown form, and it
+   is the most any fixed per-pixel response can do to the histogram. With ``--per-frame``
+   every frame gets its own curve instead (the most a per-frame stretch can do);
+3. report the classifier of ``bennu-hd realism`` over rendered splits 0-4 in the
+   **held-out direction**: fitted on A, A->B (the classifier fitted on real A, scored on
+   real B, which the curve never saw); fitted on B, B->A. The other direction scores on the
+   curve's own target, so it is reported but contaminated.
 
-Writes ``OUT/rows/NAME@LO-HI.json`` per geometry (resumed when its specification is
-unchanged), ``OUT/tone_match.json`` and ``OUT/tone_match.md``. Sandpiper is not rendered.
+Writes ``OUT/rows/fitF-seedS-NAME@LO-HI.json`` per fit, seed and geometry (resumed when its
+specification is unchanged), ``OUT/tone_match.json``, ``OUT/tone_match.md`` (with a table
+over the seeds measured in OUT) and ``OUT/tone_match.png``. Sandpiper is not rendered.
 """
 
 from __future__ import annotations
@@ -65,7 +67,11 @@ def measure_rows(name: str, args, real: dict, fits: dict[str, str]) -> dict[str,
     for fit_on, fit_name in fits.items():
         t1 = time.time()
         curve = ph.matched_response(list(lin.values()), real[fit_name], LEVELS)
-        frames = {k: curve(v) for k, v in lin.items()}
+        if args.per_frame:  # each frame stretched onto the real frame's histogram alone
+            frames = {k: ph.matched_response([v], real[fit_name], LEVELS)(v)
+                      for k, v in lin.items()}  # fmt: skip
+        else:
+            frames = {k: curve(v) for k, v in lin.items()}
         rep, table, _ = realism.measure(frames, real, seed=rf.SPLITS[0])
         splits = []
         for seed in rf.SPLITS:  # the table does not depend on the split: refit only
@@ -77,6 +83,7 @@ def measure_rows(name: str, args, real: dict, fits: dict[str, str]) -> dict[str,
             "name": name, "overrides": ov, "sites": args.sites, "frames_per_site": args.frames,
             "seed": args.seed, "sun_incidence_deg": list(args.sun), "levels": LEVELS,
             "linear_sensor": phot.to_dict(), "fit_on": fit_on, "fit_frame": fit_name,
+            **({"per_frame": True} if args.per_frame else {}),
             "held_out": held, "held_out_mean": float(np.mean([s[held] for s in splits])),
             "held_out_range": [min(s[held] for s in splits), max(s[held] for s in splits)],
             "contaminated_mean": float(np.mean([s[other] for s in splits])),
@@ -92,7 +99,7 @@ def measure_rows(name: str, args, real: dict, fits: dict[str, str]) -> dict[str,
 def _spec(name: str, args, fit_on: str) -> dict:  # noqa: ANN001
     return {"overrides": rf.LADDER[name], "sites": args.sites, "frames_per_site": args.frames,
             "seed": args.seed, "sun_incidence_deg": list(args.sun), "levels": LEVELS,
-            "fit_on": fit_on}  # fmt: skip
+            "fit_on": fit_on} | ({"per_frame": True} if args.per_frame else {})  # fmt: skip
 
 
 def main() -> None:
@@ -115,6 +122,12 @@ def main() -> None:
         help="the real frames the curve is fitted on, one fit each; each fit's "
         "held-out figure scores on the other frame (default both)",
     )
+    ap.add_argument(
+        "--per-frame",
+        action="store_true",
+        help="match every rendered frame on its own to the real frame's histogram "
+        "(a per-frame stretch; its own OUT) instead of one curve for all",
+    )
     args = ap.parse_args()
     if "sandpiper" in args.sites:
         raise SystemExit("Sandpiper is the test site: this is measured on training sites")
@@ -122,7 +135,8 @@ def main() -> None:
     (out / "rows").mkdir(parents=True, exist_ok=True)
     real, names, *_ = fit_look.real_reference()
     for name in tqdm(args.only, desc="geometries", unit="geometry"):
-        paths = {f: out / "rows" / f"fit{f}-seed{args.seed}-{rf._file(name, args.sun)}"
+        tag = "-perframe" if args.per_frame else ""
+        paths = {f: out / "rows" / f"fit{f}{tag}-seed{args.seed}-{rf._file(name, args.sun)}"
                  for f in args.fit_on}  # fmt: skip
         todo = {f: names["AB".index(f)] for f, p in paths.items()
                 if not (p.exists() and rf._matches(json.loads(p.read_text()),
@@ -145,7 +159,8 @@ def report(out: Path, args) -> None:  # noqa: ANN001
         r = json.loads(f.read_text())
         spec = {**_spec(r["name"], args, r.get("fit_on")),
                 "sun_incidence_deg": r["sun_incidence_deg"], "seed": r.get("seed")}  # fmt: skip
-        if r["name"] in rf.LADDER and rf._matches(r, spec):
+        if (r["name"] in rf.LADDER and rf._matches(r, spec)
+                and r.get("per_frame", False) == args.per_frame):  # fmt: skip
             key = (tuple(r["sun_incidence_deg"]), r["name"])
             every.setdefault(key, {}).setdefault(r["seed"], {})[r["fit_on"]] = r
     rows = {k: v[args.seed] for k, v in every.items() if args.seed in v}
@@ -153,6 +168,15 @@ def report(out: Path, args) -> None:  # noqa: ANN001
     lines = [
         "# A tone curve matched to one real frame (scripts/tone_match.py)",
         "",
+        *(
+            [
+                "**Per frame** (`--per-frame`): every rendered frame is matched on its own to the "
+                "real frame's histogram, instead of one curve for all the frames.",
+                "",
+            ]
+            if args.per_frame
+            else []
+        ),
         f"{', '.join(args.sites)}, {args.frames} frames each, seed {args.seed}, 512 px, the "
         "renders of scripts/realism_frontier.py. Linear exposure with the `ocams` sensor's "
         "PSF, dark floor and noise, then one monotone curve fitted on one real frame's grey "

@@ -192,14 +192,21 @@ def expose(
         dn = ref * (np.clip(dn, 0, None) / ref) ** (1.0 / phot.gamma)
     if phot.bias_dn > 0:
         dn = dn + np.float32(phot.bias_dn)
-    if phot.noise and rng is not None:
-        # shot noise (Gaussian limit of the Poisson law: hundreds of electrons per DN step)
-        # and read noise, drawn together: variance = electrons + read_noise^2
-        e_per_dn = phot.full_well_e / 255.0
-        electrons = np.clip(dn, 0, 255) * e_per_dn
-        sigma = np.sqrt(electrons + phot.read_noise_e**2)
-        dn = (electrons + sigma * rng.standard_normal(dn.shape, dtype=np.float32)) / e_per_dn
+    dn = _detector_noise(dn, phot, rng, ceiling=255.0)
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8), float(gain)
+
+
+def _detector_noise(dn: np.ndarray, phot: Photometry, rng: np.random.Generator | None,
+                    ceiling: float | None) -> np.ndarray:  # fmt: skip
+    """``dn`` with shot noise (Gaussian limit of the Poisson law: hundreds of electrons per DN
+    step) and read noise, drawn together (variance = electrons + read_noise^2), the signal
+    clipped to [0, ``ceiling``] first; unchanged without ``phot.noise`` or ``rng``."""
+    if not (phot.noise and rng is not None):
+        return dn
+    e_per_dn = phot.full_well_e / 255.0
+    electrons = np.clip(dn, 0, ceiling) * e_per_dn
+    sigma = np.sqrt(electrons + phot.read_noise_e**2)
+    return (electrons + sigma * rng.standard_normal(dn.shape, dtype=np.float32)) / e_per_dn
 
 
 def expose_linear(
@@ -213,12 +220,7 @@ def expose_linear(
     dn = np.nan_to_num(iof, nan=0.0).astype(np.float32) * np.float32(exposure_gain(iof, lit, phot))
     if phot.psf_sigma_px > 0:
         dn = ndimage.gaussian_filter(dn, phot.psf_sigma_px, mode="nearest")
-    dn = dn + np.float32(phot.bias_dn)
-    if phot.noise and rng is not None:
-        e_per_dn = phot.full_well_e / 255.0
-        electrons = np.clip(dn, 0, None) * e_per_dn
-        sigma = np.sqrt(electrons + phot.read_noise_e**2)
-        dn = (electrons + sigma * rng.standard_normal(dn.shape, dtype=np.float32)) / e_per_dn
+    dn = _detector_noise(dn + np.float32(phot.bias_dn), phot, rng, ceiling=None)
     return np.where(np.isfinite(iof), dn, np.float32(np.nan))
 
 

@@ -21,9 +21,10 @@ frontier's ladder (the same renders: sites, frames, seed, sun band, the `ocams` 
    real B, which the curve never saw); fitted on B, B->A. The other direction scores on the
    curve's own target, so it is reported but contaminated.
 
-Writes ``OUT/rows/fitF-seedS-NAME@LO-HI.json`` per fit, seed and geometry (resumed when its
-specification is unchanged), ``OUT/tone_match.json``, ``OUT/tone_match.md`` (with a table
-over the seeds measured in OUT) and ``OUT/tone_match.png``. Sandpiper is not rendered.
+Writes ``OUT/rows/fitF[-perframe]-seedS-NAME@LO-HI.json`` per fit, seed and geometry
+(resumed when its specification is unchanged), ``OUT/tone_match.json``,
+``OUT/tone_match.md`` (with a table over the seeds measured in OUT) and
+``OUT/tone_match.png``. Sandpiper is not rendered.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ def measure_rows(name: str, args, real: dict, fits: dict[str, str]) -> dict[str,
     out = {}
     for fit_on, fit_name in fits.items():
         t1 = time.time()
+        # the pooled curve is recorded (``curve_at_33_points``) in both modes
         curve = ph.matched_response(list(lin.values()), real[fit_name], LEVELS)
         if args.per_frame:  # each frame stretched onto the real frame's histogram alone
             frames = {k: ph.matched_response([v], real[fit_name], LEVELS)(v)
@@ -201,15 +203,8 @@ def report(out: Path, args) -> None:  # noqa: ANN001
         by = rows[key]
         r = next(iter(by.values()))
         band = "-".join(f"{x:g}" for x in key[0])
-        fr = Path(args.frontier) / "geometries" / rf._file(r["name"], r["sun_incidence_deg"])
-        pl = "not measured"
-        f = json.loads(fr.read_text()) if fr.exists() else {}
-        if f and all(f.get(k) == r[k] for k in ("sites", "frames_per_site", "seed")):
-            if f["safe_fraction"] != r["safe_fraction"]:  # the same renders, or a bug
-                raise SystemExit(f"{fr} was rendered from other frames than {r['name']}")
-            s = f["classifier_splits"]
-            pl = (f"{np.mean([x['A->B'] for x in s]):.3f} / "
-                  f"{np.mean([x['B->A'] for x in s]):.3f}")  # fmt: skip
+        power = _power_law(Path(args.frontier), r)
+        pl = "not measured" if power is None else "{:.3f} / {:.3f}".format(*_directions(power))
         both = [by[k]["held_out_mean"] for k in ("A", "B") if k in by]
         mean = f"{np.mean(both):.3f}" if len(both) == 2 else ""
         safe = " / ".join(f"{v:.2f}" for v in r["safe_fraction"].values())
@@ -259,6 +254,26 @@ def report(out: Path, args) -> None:  # noqa: ANN001
     write_atomic(out / "tone_match.md", "\n".join(lines).encode())
 
 
+def _power_law(frontier: Path, r: dict) -> dict | None:
+    """The frontier's row of the same renders as row ``r`` (power-law sensor), or None where
+    the frontier has none for these sites, frames and seed."""
+    path = frontier / "geometries" / rf._file(r["name"], r["sun_incidence_deg"])
+    if not path.exists():
+        return None
+    row = json.loads(path.read_text())
+    if not all(row.get(k) == r[k] for k in ("sites", "frames_per_site", "seed")):
+        return None
+    if row["safe_fraction"] != r["safe_fraction"]:  # the same renders, or a bug
+        raise SystemExit(f"{path} was rendered from other frames than {r['name']}")
+    return row
+
+
+def _directions(row: dict) -> tuple[float, float]:
+    """Mean A->B and B->A classifier of a row over its rendered splits."""
+    s = row["classifier_splits"]
+    return float(np.mean([x["A->B"] for x in s])), float(np.mean([x["B->A"] for x in s]))
+
+
 def _xy(pts: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
 
@@ -278,11 +293,9 @@ def _figure(rows: dict, keys: list, frontier: Path, path: Path, seed: int) -> No
             curves[f"matched on {fit}, {direction}"] = _xy(pts)
     pts = []
     for k in ks:
-        f = frontier / "geometries" / rf._file(k[1], list(band))
-        if f.exists():
-            r = json.loads(f.read_text())
-            pts.append((np.mean(list(r["safe_fraction"].values())),
-                        np.mean([x["A->B"] for x in r["classifier_splits"]])))  # fmt: skip
+        power = _power_law(frontier, next(iter(rows[k].values())))
+        if power is not None:
+            pts.append((np.mean(list(power["safe_fraction"].values())), _directions(power)[0]))
     if pts:
         curves["power law, A->B"] = _xy(pts)
     curves["target 0.65"] = (np.array([0.0, 0.6]), np.array([0.65, 0.65]))

@@ -5,6 +5,7 @@ bennu-hd experiments --data-root runs/data --runs runs --out docs/results [--epo
 bennu-hd real-images --out docs/real_images.jpg [--checkpoint PATH|default]
 bennu-hd ship-checkpoint RUN/last.pt --provenance "COMMAND"   writes the packaged default
 bennu-hd curves RUN [RUN ...] --out docs/training_curves.png [--names a,b] [--title T]
+    [--epoch-images N,N]
 """
 
 from __future__ import annotations
@@ -151,8 +152,14 @@ def cmd_curves(args: argparse.Namespace) -> int:
         raise ValueError(f"need {len(args.runs)} distinct legend names, one a run: got {names}")
     runs = dict(zip(names, args.runs, strict=True))
     logs = {name: curves.read_log(run) for name, run in runs.items()}  # clear errors before drawing
-    title = {"title": args.title} if args.title else {}  # else the module's default title
-    out = curves.training_curves_png(runs, args.out, **title)
+    kw: dict[str, Any] = {"title": args.title} if args.title else {}  # else the default title
+    if args.epoch_images:
+        counts = [c.strip() for c in args.epoch_images.split(",")]
+        if len(counts) != len(names) or not all(c.isdigit() for c in counts):
+            raise ValueError(f"--epoch-images needs {len(names)} comma-separated positive "
+                             f"integers, one a run: got {args.epoch_images!r}")  # fmt: skip
+        kw["epoch_images"] = dict(zip(names, map(int, counts), strict=True))
+    out = curves.training_curves_png(runs, args.out, **kw)
     for name, log in logs.items():
         print(curves.format_summary(name, curves.summarize(log)))
     print(f"wrote {out}")
@@ -229,4 +236,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", required=True, help="figure path, .png or .jpg")
     p.add_argument("--names", default=None, help="comma-separated legend names, one a run")
     p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--epoch-images", default=None, metavar="N,N,...",
+                   help="training images per epoch, one a run: the x axis becomes images seen, "
+                   "so runs over datasets of different sizes compare at equal cost")  # fmt: skip
     p.set_defaults(func=cmd_curves)

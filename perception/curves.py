@@ -6,7 +6,8 @@
   loss, best validation AUROC and its epoch, final validation accuracy, median images/s.
 - :func:`training_curves_png` draws a 2 x 2 figure: (a) training loss (solid) and validation
   loss (dashed), (b) validation AUROC with each run's best epoch as a dot, (c) validation
-  accuracy and (d) learning rate, all against epoch, one colour a run, a legend of run names.
+  accuracy and (d) learning rate, all against epoch (or against training images seen, for
+  runs over datasets of different sizes), one colour a run, a legend of run names.
 
 Every panel is linear in y with numeric ticks from the data range; NaN values leave gaps.
 """
@@ -345,13 +346,16 @@ def _encode(img_rgb: np.ndarray, path: Path) -> bytes:
 
 
 def training_curves_png(runs: Mapping[str, str | Path], path: str | Path, *,
-                        title: str = "BICNet training curves") -> Path:  # fmt: skip
+                        title: str = "BICNet training curves",
+                        epoch_images: Mapping[str, int] | None = None) -> Path:  # fmt: skip
     """Draw the training curves of ``runs`` (legend name -> run directory or log.csv).
 
     A :data:`FIGURE_SIZE` figure of 2 x 2 panels against epoch: (a) training loss (solid) and
     validation loss (dashed), (b) validation AUROC, each run's best epoch marked by a dot,
-    (c) validation accuracy, (d) learning rate. One colour a run. ``path`` ends in .png or
-    .jpg (JPEG quality 90); written atomically, and returned.
+    (c) validation accuracy, (d) learning rate. One colour a run. With ``epoch_images`` (run
+    name -> training images per epoch, one for every run) the x axis is the number of training
+    images seen instead, so that runs over datasets of different sizes compare at equal cost.
+    ``path`` ends in .png or .jpg (JPEG quality 90); written atomically, and returned.
     """
     from hd_gym.files import write_atomic
 
@@ -359,6 +363,17 @@ def training_curves_png(runs: Mapping[str, str | Path], path: str | Path, *,
     if not runs:
         raise ValueError("no runs to draw")
     logs = {name: read_log(run) for name, run in runs.items()}
+    xlabel = "epoch"
+    if epoch_images is not None:
+        if set(epoch_images) != set(logs):
+            raise ValueError(f"epoch_images needs one count for each run {sorted(logs)}, got "
+                             f"{sorted(epoch_images)}")  # fmt: skip
+        bad = {n: v for n, v in epoch_images.items() if isinstance(v, bool) or not
+               isinstance(v, (int, np.integer)) or v < 1}  # fmt: skip
+        if bad:
+            raise ValueError(f"images per epoch must be positive integers, got {bad}")
+        logs = {n: {**lg, "epoch": lg["epoch"] * int(epoch_images[n])} for n, lg in logs.items()}
+        xlabel = "training images seen"
     _encode(np.zeros((1, 1, 3), np.uint8), path)  # refuse a bad suffix before drawing
 
     w, h = FIGURE_SIZE
@@ -389,7 +404,7 @@ def training_curves_png(runs: Mapping[str, str | Path], path: str | Path, *,
     ]  # fmt: skip
     for k, (ser, ptitle, ylabel) in enumerate(panels):
         box = ((k % 2) * _PANEL_W, _HEADER + (k // 2) * _PANEL_H, _PANEL_W, _PANEL_H)
-        _line_panel(img, box, ser, title=ptitle, xlabel="epoch", ylabel=ylabel, xlim=xlim)
+        _line_panel(img, box, ser, title=ptitle, xlabel=xlabel, ylabel=ylabel, xlim=xlim)
 
     import cv2
 

@@ -270,3 +270,54 @@ def test_figure_marks_the_best_auroc_epoch_in_panel_b(tmp_path: Path) -> None:
         cx, cy = xy(log["epoch"][k], log["val_auroc"][k])
         assert near((cx, cy), (200, 80, 20))
         assert near((cx - 6, cy), (0, 0, 0)) == dot, k
+
+
+def test_epoch_images_puts_runs_of_equal_cost_at_the_same_x(tmp_path: Path, capsys) -> None:
+    """A run of 8 epochs of 100 images and one of 2 epochs of 400 images reach the same AUROC
+    at the same images seen: against images their points coincide, against epochs they do not."""
+    from perception.curves import _HEADER, _PANEL_H, _PANEL_W, _line_panel, _Series
+
+    cols = ["epoch", "train_loss", "val_auroc", "lr"]
+
+    def write(run: Path, epochs: int, per: int) -> Path:
+        run.mkdir()
+        seen = [per * e for e in range(1, epochs + 1)]
+        rows = [f"{e},{1 - s / 1000:.4f},{0.7 + s / 4000:.4f},0.001" for e, s in
+                zip(range(1, epochs + 1), seen, strict=True)]  # fmt: skip
+        (run / "log.csv").write_text(",".join(cols) + "\n" + "\n".join(rows) + "\n")
+        return run
+
+    small, big = write(tmp_path / "small", 8, 100), write(tmp_path / "big", 2, 400)
+    figs = {}
+    for name, kw in (("images", {"epoch_images": {"small": 100, "big": 400}}), ("epochs", {})):
+        p = training_curves_png({"small": small, "big": big}, tmp_path / f"{name}.png", **kw)
+        figs[name] = _decode(p)[..., ::-1]  # RGB
+    big_rgb = (30, 140, 30)  # the second run's colour
+
+    def on_big(fig: np.ndarray, xlim: tuple[float, float], x: float, y: float) -> bool:
+        scratch = np.full_like(fig, 255)
+        xy = _line_panel(scratch, (_PANEL_W, _HEADER, _PANEL_W, _PANEL_H),
+                         [_Series(np.array(xlim), np.array([0.725, 0.9]), big_rgb)],
+                         title="", xlabel="", ylabel="", xlim=xlim)  # fmt: skip
+        cx, cy = xy(x, y)
+        return bool(np.abs(fig[cy, cx].astype(int) - big_rgb).max() < 60)
+
+    # against images: the big run's second point (800 images, AUROC 0.9) is where it belongs
+    assert on_big(figs["images"], (100.0, 800.0), 800.0, 0.9)
+    assert on_big(figs["images"], (100.0, 800.0), 600.0, 0.85)  # on its segment from 400
+    # against epochs the same run ends at epoch 2, far from x = 8
+    assert not on_big(figs["epochs"], (1.0, 8.0), 8.0, 0.9)
+    assert on_big(figs["epochs"], (1.0, 8.0), 2.0, 0.9)
+    with pytest.raises(ValueError, match="one count for each run"):
+        training_curves_png({"small": small, "big": big}, tmp_path / "x.png",
+                            epoch_images={"small": 100})  # fmt: skip
+    with pytest.raises(ValueError, match="positive integers"):
+        training_curves_png({"small": small}, tmp_path / "x.png", epoch_images={"small": 0})
+    assert main(["curves", str(small), str(big), "--out", str(tmp_path / "cli.png"),
+                 "--epoch-images", "100,400"]) == 0  # fmt: skip
+    np.testing.assert_array_equal(_decode(tmp_path / "cli.png")[..., ::-1], figs["images"])
+    capsys.readouterr()
+    assert main(["curves", str(small), str(big), "--out", str(tmp_path / "y.png"),
+                 "--epoch-images", "100"]) == 2  # fmt: skip
+    assert "--epoch-images needs 2" in capsys.readouterr().err
+    assert not (tmp_path / "y.png").exists()

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Does more training data help at a fixed budget? The `ocams` candidate's run
+# (scripts/look_perception.sh: hires head, lr 3e-3, dropout 0.1, batch 8, every label pixel,
+# channels_last, best.pt by validation AUROC on the held-out seeds of the training sites,
+# never on Sandpiper) on FACTOR times as many frames of the same sites, for the same number
+# of iterations (60 / FACTOR epochs, the same poly schedule): 5,400 steps of 8 frames either
+# way, so the two runs cost the same and differ only in how many distinct frames they see.
+#
+# The larger datasets are supersets of the candidate's: frame k of a dataset is drawn from
+# (seed, site, k) alone (hd_gym/dataset.py), so its first 240 frames are the candidate's
+# 240, and its scenes (seed 0: terrain seeds 0..FRAMES/8-1) never meet the validation
+# scenes (seed 1: 1000..1003). The validation frames are the candidate's (seed 1, 32 a site).
+#
+# Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
+# epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
+# training (5,400 iterations, alone), as the candidate. With SANDPIPER=1 it then reports the
+# run on Sandpiper's ocams renders (the candidate's test set), once.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin/bennu-hd}
+FACTOR=${FACTOR:-4}
+DATA=${DATA:-runs/data_ocams_x$FACTOR}
+VAL=${VAL:-runs/data_ocams}
+OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR}
+WORKERS=${WORKERS:-2}
+frames=$((240 * FACTOR))
+if [ $((60 % FACTOR)) -ne 0 ]; then
+    echo "FACTOR must divide 60 (the candidate's epochs), got $FACTOR" >&2
+    exit 2
+fi
+epochs=$((60 / FACTOR))
+for site in nightingale kingfisher osprey; do
+    "$BIN" generate --site "$site" --frames 32 --seed 1 --out "$VAL/${site}_val" \
+        --look ocams --workers "$WORKERS"
+    "$BIN" generate --site "$site" --frames "$frames" --seed 0 --out "$DATA/$site" \
+        --look ocams --workers "$WORKERS"
+done
+resume=()
+[ -f "$OUT/last.pt" ] && resume=(--resume)
+"$BIN" train --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
+    --val "$VAL/nightingale_val" "$VAL/kingfisher_val" "$VAL/osprey_val" \
+    --out "$OUT" --epochs "$epochs" --loss-resolution full --channels-last --select auroc \
+    --dropout 0.1 --head hires --lr 3e-3 ${STOP_AFTER:+--stop-after "$STOP_AFTER"} \
+    "${resume[@]}"
+if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish
+    exit 0
+fi
+if [ -n "${SANDPIPER:-}" ]; then
+    "$BIN" generate --site sandpiper --frames 240 --seed 0 --out "$VAL/sandpiper" \
+        --look ocams --workers "$WORKERS"
+    "$BIN" evaluate --checkpoint "$OUT/best.pt" --data "$VAL/sandpiper" --out "$OUT/eval" \
+        --samples 8 --seed 0
+fi

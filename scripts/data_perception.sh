@@ -35,13 +35,7 @@ for site in nightingale kingfisher osprey; do
     "$BIN" generate --site "$site" --frames "$frames" --seed 0 --out "$DATA/$site" \
         --look ocams --workers "$WORKERS"
 done
-resume=()
-[ -f "$OUT/last.pt" ] && resume=(--resume)
-"$BIN" train --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
-    --val "$VAL/nightingale_val" "$VAL/kingfisher_val" "$VAL/osprey_val" \
-    --out "$OUT" --epochs "$epochs" --loss-resolution full --channels-last --select auroc \
-    --dropout 0.1 --head hires --lr 3e-3 ${STOP_AFTER:+--stop-after "$STOP_AFTER"} \
-    "${resume[@]}"
+VAL="$VAL" BIN="$BIN" bash scripts/train_nko.sh "$DATA" "$OUT" --lr 3e-3 --epochs "$epochs"
 if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish
     exit 0
 fi

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,15 +83,17 @@ def _bicnet2(cls: type, **kw: Any) -> BICNet:
 
 
 @torch.no_grad()
-def histograms(model: BICNet, ds: Dataset, with_depth: bool) -> dict[str, np.ndarray]:
+def histograms(model: BICNet, ds: Dataset, with_depth: bool,
+               frames: Sequence[int] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """(2, bins) histograms of eval-mode P(safe) of the safe and the unsafe labelled pixels of
-    ``ds``: overall (``"all"``) and by each frame's sun incidence and GSD."""
+    ``ds`` (or of its ``frames`` only): overall (``"all"``) and by each frame's sun incidence
+    and GSD."""
     model.eval()
     bins = 1024
     edges = {"incidence_deg": (20, 35, 50, 70), "gsd_m": (0.05, 0.075, 0.11, 0.16)}
     hists: dict[str, np.ndarray] = {}
     data = _WithDepth(ds, None) if with_depth else ds.as_torch()
-    for k in range(len(ds)):
+    for k in range(len(ds)) if frames is None else (int(f) for f in frames):
         x, lab = data[k]
         p = torch.softmax(model(x[None]).float(), 1)[0, 1].numpy()
         lab = lab.numpy()

@@ -15,15 +15,19 @@ and frames 240-959 are frames of the same sites that only the larger run saw. Ab
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
-import torch
 
-from hd_gym.dataset import Dataset
-from perception import train as T
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from depth_screen import aurocs, histograms  # noqa: E402
+
+from hd_gym.dataset import Dataset  # noqa: E402
+from perception import train as T  # noqa: E402
+from perception.bicnet import BICNet  # noqa: E402
 
 SITES = ("nightingale", "kingfisher", "osprey")
-BINS = 1024
 
 
 def _range(text: str) -> tuple[int, int]:
@@ -33,23 +37,16 @@ def _range(text: str) -> tuple[int, int]:
     return int(lo), int(hi)
 
 
-@torch.no_grad()
-def range_auroc(model: torch.nn.Module, data: str, lo: int, hi: int, per_site: int) -> float:
+def range_auroc(model: BICNet, data: str, lo: int, hi: int, per_site: int) -> float:
     """Pooled eval-mode AUROC over ``per_site`` frames evenly spaced in ``lo..hi`` a site."""
-    model.eval()
-    h = np.zeros((2, BINS), np.int64)
+    pooled = 0
     for site in SITES:
         ds = Dataset(f"{data}/{site}")
         if hi >= len(ds):
             raise SystemExit(f"{data}/{site} has {len(ds)} frames, fewer than the range {lo}-{hi}")
-        frames = ds.as_torch()
-        for k in np.linspace(lo, hi, per_site).round().astype(int):
-            x, lab = frames[int(k)]
-            p = torch.softmax(model(x[None]).float(), 1)[0, 1].numpy()
-            lab = lab.numpy()
-            i = np.minimum((p * BINS).astype(np.int64), BINS - 1)
-            h += np.stack([np.bincount(i[lab == c], minlength=BINS) for c in (1, 0)])
-    return float(T._auroc_from_histograms(h[0], h[1]))
+        frames = np.linspace(lo, hi, per_site).round().astype(int)
+        pooled = pooled + histograms(model, ds, False, frames)["all"]
+    return aurocs({"all": pooled})["all"][0]
 
 
 def main() -> None:

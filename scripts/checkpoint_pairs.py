@@ -5,7 +5,8 @@ site is never meant to be read here). Every checkpoint sees the same frames, the
 labelled pixels a frame (seeded) and the same MC masks (frame ``k`` seeded with ``k``); for each
 set and checkpoint it reports the pooled AUROC of the MC-mean P(safe) for the safe label and,
 for every checkpoint after the first, its difference from the first with a 95 % bootstrap
-interval over frames (paired: the same resampled frames for both)::
+interval over frames, or with ``--by scene`` over scenes (the frames of one terrain resampled
+together, since they are not independent; paired: the same resample for both)::
 
     python scripts/checkpoint_pairs.py \\
         --checkpoints perception/weights/bicnet_hires_lr3e-3.pt \\
@@ -41,10 +42,12 @@ def _parse_set(text: str) -> tuple[str, list[str]]:
     return name, [d for d in dirs.split(",") if d]
 
 
-def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray]:
-    """The frames of ``roots`` with the labelled pixels drawn from each (seeded, rng 0)."""
+def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+    """The frames of ``roots`` with the labelled pixels drawn from each (seeded, rng 0), each
+    pixel's label, its frame index and its scene index (one per dataset and terrain seed)."""
     rng = np.random.default_rng(0)
-    frames, labels, frame_of = [], [], []
+    frames, labels, frame_of, scene_of = [], [], [], []
+    scenes: dict[tuple[str, int], int] = {}
     for root in roots:
         ds = Dataset(root)
         for i in range(len(ds)):
@@ -55,7 +58,9 @@ def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray
             frames.append((f, idx))
             labels.append(lab[idx])
             frame_of.append(np.full(idx.size, len(frames) - 1))
-    return frames, np.concatenate(labels), np.concatenate(frame_of)
+            scene = scenes.setdefault((root, int(ds.listed(i)["scene_seed"])), len(scenes))
+            scene_of.append(np.full(idx.size, scene))
+    return frames, np.concatenate(labels), np.concatenate(frame_of), np.concatenate(scene_of)
 
 
 def main() -> None:
@@ -66,7 +71,9 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=1, help="dihedral views (perception.mc)")
     ap.add_argument("--samples", type=int, default=8, help="MC passes")
     ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
-    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the frames")
+    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
+    ap.add_argument("--by", choices=("frame", "scene"), default="frame",
+                    help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
     args = ap.parse_args()
     if len(args.checkpoints) < 2:
         raise SystemExit("--checkpoints: give at least two (the first is the reference)")
@@ -75,7 +82,7 @@ def main() -> None:
 
     rows = []
     for name, roots in sets:
-        frames, lab, fr = _sample(roots, args.pixels)
+        frames, lab, fr, sc = _sample(roots, args.pixels)
         k = len(frames)
         probs = []
         for c, model in zip(args.checkpoints, models, strict=True):
@@ -90,9 +97,11 @@ def main() -> None:
         base = auroc(probs[0], lab)
         for c, p in zip(args.checkpoints, probs, strict=True):
             a = auroc(p, lab)
-            row = {"set": name, "checkpoint": c, "frames": k, "auroc": a}
+            row = {"set": name, "checkpoint": c, "frames": k, "scenes": int(sc.max()) + 1,
+                   "auroc": a}  # fmt: skip
             if p is not probs[0]:
-                lo, hi = auroc_difference_interval(p, probs[0], lab, fr, n_boot=args.boot)
+                unit = fr if args.by == "frame" else sc
+                lo, hi = auroc_difference_interval(p, probs[0], lab, unit, n_boot=args.boot)
                 row |= {"diff": a - base, "lo": lo, "hi": hi}
             rows.append(row)
 
@@ -102,11 +111,12 @@ def main() -> None:
         "`python scripts/checkpoint_pairs.py --checkpoints "
         + " ".join(args.checkpoints)
         + "".join(f' --set "{n}={",".join(r)}"' for n, r in sets)
-        + f" --views {args.views}`",
+        + f" --views {args.views}"
+        + (" --by scene`" if args.by == "scene" else "`"),
         "",
         f"T = {args.samples} MC passes, {args.views} view(s), {args.pixels} labelled pixels a "
         f"frame, pooled; differences against the first checkpoint with a 95 % bootstrap "
-        f"interval over frames ({args.boot} resamples, paired).",
+        f"interval over {args.by}s ({args.boot} resamples, paired).",
         "",
         "| frames | checkpoint | AUROC of P(safe) | minus the first |",
         "|---|---|---:|---|",

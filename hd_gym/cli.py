@@ -233,7 +233,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
                            frames_per_scene=args.frames_per_scene, workers=args.workers,
                            extent_m=args.extent, resolution_m=args.resolution,
                            use_ray=use_ray, ray_address=ray_address, look=args.look,
-                           sun_incidence_deg=tuple(args.sun_incidence))  # fmt: skip
+                           sun_incidence_deg=tuple(args.sun_incidence),
+                           terrain_jitter=args.terrain_jitter)  # fmt: skip
     print(f"wrote {args.frames} frames of {args.site} to {out}/ (manifest.json, frames/)")
     return 0
 
@@ -361,6 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames-per-scene", type=int, default=8, help="frames per terrain")
     p.add_argument("--extent", type=_positive, default=51.2, help="DEM side in metres")
     p.add_argument("--resolution", type=_positive, default=0.05, help="metres per DEM cell")
+    p.add_argument("--terrain-jitter", type=float, default=0.0, metavar="SIGMA",
+                   help="scale the site's regolith, clast, crater, pond, texture and slope "
+                        "statistics per scene by lognormal factors of this log-sd (default 0: "
+                        "the preset)")  # fmt: skip
     p.set_defaults(func=cmd_generate)
     p = sub.add_parser("distributions", help="histograms of datasets' per-frame statistics")
     p.add_argument("datasets", nargs="+", help="directories made by bennu-hd generate")

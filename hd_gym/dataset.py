@@ -56,6 +56,18 @@ SURVEY_VIEWING_SIGMA_DEG = 12.0  # half-normal: ~96 % of the frames below 25 deg
 SUN_INCIDENCE_DEG = (20.0, 70.0)
 TAG_GSD_M = (0.2, 0.05)  # first and last frame at 256 px over the 51.2 m DEM
 TAG_VIEWING_DEG = 7.0
+# Preset fields that ``terrain_jitter`` scales per scene (each by its own lognormal factor),
+# with the bound each stays below: the amounts of regolith roughness, clasts, craters, ponds,
+# boulder texture and mesoscale slope, the statistics in which the TAG sites differ.
+JITTERED_FIELDS: tuple[tuple[str, float], ...] = (
+    ("regolith_rms_m", math.inf),
+    ("gravel_rms_m", math.inf),
+    ("boulder_density_gt1m", math.inf),
+    ("crater_density", math.inf),
+    ("smooth_patch_fraction", 0.9),
+    ("boulder_texture_m", math.inf),
+    ("local_slope_deg", 45.0),
+)
 
 
 class DatasetFrameError(FileError):
@@ -81,8 +93,15 @@ class GeneratorConfig:
     resolution_m: float = 0.05
     look: str = "legacy"
     sun_incidence_deg: tuple[float, float] = SUN_INCIDENCE_DEG
+    terrain_jitter: float = 0.0
 
     def __post_init__(self) -> None:
+        j = float(self.terrain_jitter)
+        if not (math.isfinite(j) and 0.0 <= j <= 1.0):
+            raise ValueError(f"terrain_jitter must be in [0, 1] (the sd of the log of each "
+                             f"scene's factor; 0 renders the presets), "
+                             f"got {self.terrain_jitter}")  # fmt: skip
+        object.__setattr__(self, "terrain_jitter", j)
         if self.look not in LOOKS:
             raise ValueError(f"unknown look {self.look!r}; choose one of {', '.join(LOOKS)}")
         lo, hi = (float(v) for v in self.sun_incidence_deg)
@@ -118,8 +137,29 @@ class GeneratorConfig:
                 raise ValueError(f"{name} must be positive, got {v}")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form (stable key order; tuples as lists, as the manifest reads back)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        """JSON-friendly form (stable key order; tuples as lists, as the manifest reads back).
+
+        ``terrain_jitter`` appears only when it is not 0, so that a dataset of the presets has
+        the manifest it had before the setting existed.
+        """
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        if d["terrain_jitter"] == 0.0:
+            del d["terrain_jitter"]
+        return d
+
+    def terrain_overrides(self, scene_seed: int) -> dict[str, float]:
+        """The preset fields the scene of ``scene_seed`` is generated with (empty without
+        jitter): each field of :data:`JITTERED_FIELDS` times ``exp(terrain_jitter * z)``,
+        ``z`` standard normal, drawn from (seed, site, scene) alone and capped at its bound."""
+        if self.terrain_jitter == 0.0:
+            return {}
+        preset = terrain.SITES[self.site]
+        scene = scene_seed - self.seed * 1000
+        z = np.random.default_rng([self.seed, _site_key(self.site), scene, 7_000_002]).normal(
+            size=len(JITTERED_FIELDS)
+        )
+        return {name: float(min(getattr(preset, name) * math.exp(self.terrain_jitter * zi), cap))
+                for (name, cap), zi in zip(JITTERED_FIELDS, z, strict=True)}  # fmt: skip
 
     def scene_seed(self, index: int) -> int:
         """Terrain seed of the scene frame ``index`` is rendered over."""
@@ -294,6 +334,9 @@ def _render_frame(cfg: GeneratorConfig, scene: Scene, renderer: Renderer, index:
     meta.update(frame_index=index, scene_seed=cfg.scene_seed(index), site=cfg.site,
                 mode=cfg.mode, trajectory=cfg.trajectory, sample=draw.to_dict(),
                 safe_fraction=_safe_fraction(frame.label(cfg.mode)))  # fmt: skip
+    overrides = cfg.terrain_overrides(cfg.scene_seed(index))
+    if overrides:
+        meta["terrain_overrides"] = overrides
     write_atomic(json_path, json_bytes(meta))
 
 
@@ -306,7 +349,8 @@ def _render_scene(cfg: GeneratorConfig, scene_seed: int, indices: list[int], out
                   on_frame: Callable[[], None] | None = None) -> list[int]:  # fmt: skip
     """Build one scene and render the given frames of it (a worker's unit of work)."""
     scene = Scene.from_site(cfg.site, scene_seed, extent_m=cfg.extent_m,
-                            resolution_m=cfg.resolution_m)  # fmt: skip
+                            resolution_m=cfg.resolution_m,
+                            **cfg.terrain_overrides(scene_seed))  # fmt: skip
     renderer = _renderer(cfg.renderer, cfg.look)
     for k in indices:
         _render_frame(cfg, scene, renderer, k, Path(out_dir))
@@ -465,6 +509,8 @@ def _check_existing(out: Path, cfg: GeneratorConfig) -> None:
     # a manifest from before a setting existed was made with that setting's default
     defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
                 for f in fields(GeneratorConfig) if f.default is not MISSING}  # fmt: skip
+    if "terrain_jitter" not in new:
+        new["terrain_jitter"] = 0.0  # compared too: an older manifest had none
     for key, now in new.items():
         was = old.get(key, defaults.get(key))
         if was is None or was != now:
@@ -494,6 +540,7 @@ def generate_dataset(
     ray_address: str | None = None,
     look: str = "legacy",
     sun_incidence_deg: tuple[float, float] = SUN_INCIDENCE_DEG,
+    terrain_jitter: float = 0.0,
 ) -> Path:
     """Render a dataset of ``frames`` frames of ``site`` into ``out_dir``; returns it.
 
@@ -511,7 +558,9 @@ def generate_dataset(
     ``extent_m``/``resolution_m`` go to the terrain generator (the GSD ranges scale with
     ``extent_m`` and ``size``). ``look`` picks the renderer's photometry and sub-cell relief
     (:func:`hd_gym.render.look_settings`); ``sun_incidence_deg`` the range the sun's
-    incidence is drawn from, uniformly.
+    incidence is drawn from, uniformly. ``terrain_jitter`` > 0 generates each scene with the
+    site's preset scaled per scene (:meth:`GeneratorConfig.terrain_overrides`, recorded in
+    every frame's json): a training set that spans more terrain than the site's own.
     """
     if camera is None:
         camera = "samcam" if trajectory == "tag" else "mapcam"
@@ -519,7 +568,8 @@ def generate_dataset(
                           mode=mode, trajectory=trajectory, camera=camera, renderer=renderer,
                           frames_per_scene=frames_per_scene, extent_m=float(extent_m),
                           resolution_m=float(resolution_m), look=look,
-                          sun_incidence_deg=tuple(sun_incidence_deg))  # fmt: skip
+                          sun_incidence_deg=tuple(sun_incidence_deg),
+                          terrain_jitter=terrain_jitter)  # fmt: skip
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers}")
     if use_ray:

@@ -1,6 +1,7 @@
 """Benchmark BICNet training throughput: one optimiser step, and reading a training frame.
 
     python bench/bench_train.py [--size 256] [--batch 8] [--steps 12] [--data DIR]
+        [--head official|hires] [--dropout 0.5]
 
 Prints the median wall time of one AdamW step (forward, cascade loss, backward, update;
 dropout 0.5, train mode) and the images per second, for the loss at the heads' resolution
@@ -23,10 +24,11 @@ import torch
 from perception.bicnet import BICNet, cascade_loss
 
 
-def step_seconds(size: int, batch: int, steps: int, resolution: str, channels_last: bool) -> float:
+def step_seconds(size: int, batch: int, steps: int, resolution: str, channels_last: bool,
+                 head: str = "official", dropout: float = 0.5) -> float:  # fmt: skip
     """Median seconds of one training step (after two warm-up steps)."""
     torch.manual_seed(0)
-    model = BICNet(num_classes=2, in_channels=1, dropout=0.5)
+    model = BICNet(num_classes=2, in_channels=1, dropout=dropout, head=head)
     img = torch.rand(batch, 1, size, size)
     lab = (torch.rand(batch, size, size) < 0.5).long()
     if channels_last:
@@ -71,13 +73,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--losses", default="nearest,full,soft", help="comma-separated")
+    ap.add_argument("--head", choices=("official", "hires"), default="official")
+    ap.add_argument("--dropout", type=float, default=0.5)
     args = ap.parse_args()
-    print(f"BICNet training step, batch {args.batch} at {args.size} px, {torch.get_num_threads()} "
-          f"torch threads, median of {args.steps}")  # fmt: skip
+    print(f"BICNet ({args.head} head, dropout {args.dropout}) training step, batch {args.batch} "
+          f"at {args.size} px, {torch.get_num_threads()} torch threads, "
+          f"median of {args.steps}")  # fmt: skip
     base = None
     for res in args.losses.split(","):
         for cl in (False, True):
-            s = step_seconds(args.size, args.batch, args.steps, res, cl)
+            s = step_seconds(args.size, args.batch, args.steps, res, cl, args.head, args.dropout)
             base = base or s
             print(f"  loss {res:>7}, {'channels_last' if cl else 'contiguous':>13}: {s:.3f} s, "
                   f"{args.batch / s:5.1f} images/s ({base / s:.2f}x)")  # fmt: skip

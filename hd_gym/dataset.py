@@ -136,14 +136,15 @@ class GeneratorConfig:
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be positive, got {v}")
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, *, complete: bool = False) -> dict[str, Any]:
         """JSON-friendly form (stable key order; tuples as lists, as the manifest reads back).
 
         ``terrain_jitter`` appears only when it is not 0, so that a dataset of the presets has
-        the manifest it had before the setting existed.
+        the manifest it had before the setting existed; ``complete`` keeps every setting (to
+        compare with a manifest).
         """
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-        if d["terrain_jitter"] == 0.0:
+        if not complete and d["terrain_jitter"] == 0.0:
             del d["terrain_jitter"]
         return d
 
@@ -505,12 +506,10 @@ def _check_existing(out: Path, cfg: GeneratorConfig) -> None:
             f"{LOOK_VERSIONS[cfg.look]} (docs/rendering.md): resuming would mix the two, "
             "so generate into another directory"
         )
-    new = cfg.to_dict()
+    new = cfg.to_dict(complete=True)
     # a manifest from before a setting existed was made with that setting's default
     defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
                 for f in fields(GeneratorConfig) if f.default is not MISSING}  # fmt: skip
-    if "terrain_jitter" not in new:
-        new["terrain_jitter"] = 0.0  # compared too: an older manifest had none
     for key, now in new.items():
         was = old.get(key, defaults.get(key))
         if was is None or was != now:

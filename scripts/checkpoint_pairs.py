@@ -112,7 +112,12 @@ def main() -> None:
         + " ".join(args.checkpoints)
         + "".join(f' --set "{n}={",".join(r)}"' for n, r in sets)
         + f" --views {args.views}"
-        + (" --by scene`" if args.by == "scene" else "`"),
+        + "".join(
+            f" --{k} {getattr(args, k)}"
+            for k in ("samples", "pixels", "boot", "by")
+            if getattr(args, k) != ap.get_default(k)
+        )  # the settings that were changed
+        + "`",
         "",
         f"T = {args.samples} MC passes, {args.views} view(s), {args.pixels} labelled pixels a "
         f"frame, pooled; differences against the first checkpoint with a 95 % bootstrap "

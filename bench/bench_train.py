@@ -1,15 +1,16 @@
 """Benchmark BICNet training throughput: one optimiser step, and reading a training frame.
 
     python bench/bench_train.py [--size 256] [--batch 8] [--steps 12] [--data DIR]
-        [--head official|hires] [--dropout 0.5]
+        [--head official|hires] [--dropout 0.5] [--compile]
 
 Prints the median wall time of one AdamW step (forward, cascade loss, backward, update;
 dropout 0.5, train mode) and the images per second, for the loss at the heads' resolution
 ("nearest", the shipped checkpoint's recipe), at the labels' ("full") and as block soft
 targets at the heads' ("soft": every label pixel, no full-size logits), in contiguous and
-channels_last memory formats; then, with ``--data`` (a ``bennu-hd generate`` dataset), the
-median time to read one frame for training: the whole frame (``Dataset[k]``: image, both
-labels, depth/shadow npz, metadata) against ``Dataset.image_and_label``.
+channels_last memory formats (with ``--compile``, the model also under ``torch.compile``,
+its first step's compile time printed apart); then, with ``--data`` (a ``bennu-hd generate``
+dataset), the median time to read one frame for training: the whole frame (``Dataset[k]``:
+image, both labels, depth/shadow npz, metadata) against ``Dataset.image_and_label``.
 """
 
 from __future__ import annotations
@@ -25,8 +26,13 @@ from perception.bicnet import BICNet, cascade_loss
 
 
 def step_seconds(size: int, batch: int, steps: int, resolution: str, channels_last: bool,
-                 head: str = "official", dropout: float = 0.5) -> float:  # fmt: skip
-    """Median seconds of one training step (after two warm-up steps)."""
+                 head: str = "official", dropout: float = 0.5,
+                 compile: bool = False) -> tuple[float, float]:  # fmt: skip
+    """(median seconds of one training step after two warm-up steps, seconds of the first).
+
+    With ``compile`` the forward runs under ``torch.compile`` (the backward through its
+    graph), so the first step holds the compilation.
+    """
     torch.manual_seed(0)
     model = BICNet(num_classes=2, in_channels=1, dropout=dropout, head=head)
     img = torch.rand(batch, 1, size, size)
@@ -36,16 +42,16 @@ def step_seconds(size: int, batch: int, steps: int, resolution: str, channels_la
         img = img.contiguous(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     model.train()
+    forward = torch.compile(model) if compile else model
     times = []
-    for i in range(steps + 2):
+    for _ in range(steps + 2):
         t0 = time.perf_counter()
-        loss = cascade_loss(model(img), lab, resolution=resolution)
+        loss = cascade_loss(forward(img), lab, resolution=resolution)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if i >= 2:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[2:]), times[0]
 
 
 def read_ms(data: Path, frames: int = 24) -> tuple[float, float]:
@@ -75,6 +81,8 @@ def main() -> None:
     ap.add_argument("--losses", default="nearest,full,soft", help="comma-separated")
     ap.add_argument("--head", choices=("official", "hires"), default="official")
     ap.add_argument("--dropout", type=float, default=0.5)
+    ap.add_argument("--compile", action="store_true",
+                    help="also time each setting with the model under torch.compile")  # fmt: skip
     args = ap.parse_args()
     print(f"BICNet ({args.head} head, dropout {args.dropout}) training step, batch {args.batch} "
           f"at {args.size} px, {torch.get_num_threads()} torch threads, "
@@ -82,10 +90,14 @@ def main() -> None:
     base = None
     for res in args.losses.split(","):
         for cl in (False, True):
-            s = step_seconds(args.size, args.batch, args.steps, res, cl, args.head, args.dropout)
-            base = base or s
-            print(f"  loss {res:>7}, {'channels_last' if cl else 'contiguous':>13}: {s:.3f} s, "
-                  f"{args.batch / s:5.1f} images/s ({base / s:.2f}x)")  # fmt: skip
+            for comp in (False, True) if args.compile else (False,):
+                s, first = step_seconds(args.size, args.batch, args.steps, res, cl, args.head,
+                                        args.dropout, comp)  # fmt: skip
+                base = base or s
+                fmt = ("channels_last" if cl else "contiguous") + (", compiled" if comp else "")
+                extra = f"; first step {first:.0f} s (compiling)" if comp else ""
+                print(f"  loss {res:>7}, {fmt:>23}: {s:.3f} s, "
+                      f"{args.batch / s:5.1f} images/s ({base / s:.2f}x){extra}")  # fmt: skip
     if args.data is not None:
         full, light = read_ms(args.data)
         print(f"reading a training frame: {full:.2f} ms whole frame, {light:.2f} ms image and "

@@ -1,0 +1,131 @@
+"""scripts/checkpoint_pairs.py: the frames it pools, the scenes it resamples, what it records.
+
+The interval itself is ``perception.metrics.auroc_difference_interval`` (tested in
+tests/test_metrics.py); here the script's own parts: which pixels it draws, which scene each
+belongs to (checked against the generator's frames-per-scene, not against the lookup the
+script uses), that a checkpoint paired with itself differs by exactly zero, and that the
+table names every setting that was changed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hd_gym.dataset import Dataset, generate_dataset
+from perception.metrics import IGNORE_LABEL
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "checkpoint_pairs.py"
+DEFAULT = ROOT / "perception" / "weights" / "bicnet_default.pt"
+OFFICIAL = ROOT / "perception" / "weights" / "bicnet_official.pt"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("checkpoint_pairs", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def two_sets(tmp_path_factory) -> tuple[Path, Path]:
+    """4 Nightingale frames over 2 terrains and 3 Osprey frames over 3, 64 px raycast."""
+    small = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
+    root = tmp_path_factory.mktemp("pairs")
+    a = generate_dataset(root / "a", site="nightingale", frames=4, seed=5, frames_per_scene=2,
+                         **small)  # fmt: skip
+    b = generate_dataset(root / "b", site="osprey", frames=3, seed=6, frames_per_scene=1, **small)
+    return a, b
+
+
+def test_sample_draws_labelled_pixels_and_groups_them_by_terrain(two_sets) -> None:
+    a, b = two_sets
+    mod = _module()
+    frames, lab, frame_of, scene_of = mod._sample([str(a), str(b)], pixels=50)
+    assert len(frames) == 7
+    # the generator's frames-per-scene: a's frames 0-1 and 2-3 share a terrain, each of b's
+    # frames has its own, and no terrain of one dataset is one of the other's
+    per_frame = [int(scene_of[frame_of == k][0]) for k in range(7)]
+    assert per_frame == [0, 0, 1, 1, 2, 3, 4]
+    for k in range(7):  # one scene per frame's pixels
+        assert np.unique(scene_of[frame_of == k]).size == 1
+    # every drawn pixel is labelled, and carries its frame's label
+    k = 0
+    for root in (a, b):
+        ds = Dataset(root)
+        for i in range(len(ds)):
+            f, idx = frames[k]
+            full = ds[i].labels[ds.mode].ravel()
+            n_lab = int((full != IGNORE_LABEL).sum())
+            assert idx.size == min(50, n_lab) == int((frame_of == k).sum())
+            assert np.unique(idx).size == idx.size
+            assert np.array_equal(lab[frame_of == k], full[idx])
+            k += 1
+    assert not np.any(lab == IGNORE_LABEL)
+    again = mod._sample([str(a), str(b)], pixels=50)  # seeded: the same draw
+    assert np.array_equal(again[1], lab) and np.array_equal(again[3], scene_of)
+
+
+def test_pairs_table_zero_against_itself_and_the_settings_it_ran(two_sets, tmp_path) -> None:
+    a, b = two_sets
+    out = tmp_path / "pairs.md"
+    cmd = [sys.executable, str(SCRIPT), "--checkpoints", str(DEFAULT), str(DEFAULT),
+           str(OFFICIAL), "--set", f"both={a},{b}", "--set", f"osprey={b}", "--out", str(out),
+           "--samples", "2", "--pixels", "60", "--boot", "200", "--by", "scene"]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT)
+    doc = json.loads(out.with_suffix(".json").read_text())
+    rows = doc["rows"]
+    assert [(r["set"], r["frames"], r["scenes"]) for r in rows] == (
+        [("both", 7, 5)] * 3 + [("osprey", 3, 3)] * 3
+    )
+    for first, same, other in (rows[:3], rows[3:]):
+        assert "diff" not in first
+        assert same["auroc"] == first["auroc"]
+        assert same["diff"] == same["lo"] == same["hi"] == 0.0
+        assert other["diff"] == pytest.approx(other["auroc"] - first["auroc"], abs=1e-12)
+        assert other["lo"] <= other["hi"]
+    assert all(0.0 <= r["auroc"] <= 1.0 for r in rows)
+    text = out.read_text()
+    command = text.splitlines()[2]
+    for setting in ("--samples 2", "--pixels 60", "--boot 200", "--by scene", "--views 1"):
+        assert setting in command
+    assert "interval over scenes" in text
+    assert f"`{OFFICIAL}`" in text
+
+
+def _pair_count_auroc(p: np.ndarray, lab: np.ndarray) -> float:
+    """AUROC by its definition: over every (safe, unsafe) pair, safe higher 1, a tie 1/2."""
+    pos, neg = p[lab == 1], p[lab == 0]
+    d = pos[:, None] - neg[None, :]
+    return float(((d > 0).sum() + 0.5 * (d == 0).sum()) / d.size)
+
+
+def test_pairs_auroc_is_the_pooled_auroc_of_the_mc_mean(two_sets, tmp_path) -> None:
+    """The reported AUROC against the pair count of MC-mean P(safe) predicted here, frame by
+    frame, on the pixels the script draws (frame k's masks seeded with k)."""
+    from perception.condition import model_input
+    from perception.mc import mc_predict
+    from perception.train import load_checkpoint
+
+    a, _ = two_sets
+    out = tmp_path / "one.md"
+    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(OFFICIAL), str(DEFAULT),
+                    "--set", f"a={a}", "--out", str(out), "--samples", "2", "--pixels", "60"],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
+    for row, path in zip(rows, (OFFICIAL, DEFAULT), strict=True):
+        model = load_checkpoint(path)[0]
+        p = np.concatenate([
+            mc_predict(model, model_input(model, f.image, f.metadata), 2, seed=j, views=1)
+            .prob_safe.ravel()[idx]
+            for j, (f, idx) in enumerate(frames)
+        ])  # fmt: skip
+        assert row["auroc"] == pytest.approx(_pair_count_auroc(p, lab), abs=1e-9)

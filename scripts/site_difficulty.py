@@ -1,0 +1,98 @@
+"""What makes a site hard for BICNet: its labels' grid ceilings beside the models' AUROC.
+
+    python scripts/site_difficulty.py --checkpoints A.pt B.pt \\
+        --set "nightingale=runs/val_wide/ocams/nightingale_val" \\
+        --set "osprey=runs/val_wide/ocams/osprey_val3" --out docs/results/site_difficulty.md
+
+For every set (validation renders; the test site is not meant to be read here), on the
+labelled pixels that scripts/checkpoint_pairs.py draws (the same seeded sample, ``--pixels`` a
+frame): the safe prior, the median GSD, the AUROC of the 1/8- and 1/4-grid ceilings
+(``perception.metrics.grid_ceiling``: the labels' block means upsampled as BICNet upsamples,
+what an oracle on that output grid scores) and, for each checkpoint, the AUROC of its MC-mean
+P(safe) (T = ``--samples``, frame k's masks seeded with k) and its share of the way from 0.5
+to the 1/4 ceiling. A site whose ceilings are as high as another's but whose models score
+lower is hard for the image, not for the output grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkpoint_pairs import _parse_set, _sample  # noqa: E402
+
+from hd_gym.files import write_atomic  # noqa: E402
+from perception.condition import model_input  # noqa: E402
+from perception.mc import mc_predict  # noqa: E402
+from perception.metrics import auroc, grid_ceiling  # noqa: E402
+from perception.train import load_checkpoint  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoints", nargs="+", required=True, metavar="PT")
+    ap.add_argument("--set", action="append", required=True, metavar="NAME=DIRS", dest="sets")
+    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
+    ap.add_argument("--samples", type=int, default=8, help="MC passes")
+    ap.add_argument("--pixels", type=int, default=1500, help="labelled pixels sampled a frame")
+    args = ap.parse_args()
+    sets = [_parse_set(s) for s in args.sets]
+    models = [load_checkpoint(c)[0] for c in args.checkpoints]
+    rows = []
+    for name, roots in sets:
+        frames, lab, _, scenes = _sample(roots, args.pixels)
+        c8, c4 = (
+            np.concatenate([grid_ceiling(f.labels[f.metadata["mode"]], k).ravel()[i]
+                            for f, i in frames])
+            for k in (8, 4)
+        )  # fmt: skip
+        row = {"set": name, "frames": len(frames), "scenes": int(scenes.max()) + 1,
+               "safe_prior": float(np.mean(lab == 1)),
+               "gsd_median_m": float(np.median([f.metadata["gsd_m"] for f, _ in frames])),
+               "ceiling_8": auroc(c8, lab), "ceiling_4": auroc(c4, lab), "models": {}}  # fmt: skip
+        for c, model in zip(args.checkpoints, models, strict=True):
+            p = np.concatenate([
+                mc_predict(model, model_input(model, f.image, f.metadata), args.samples,
+                           seed=j, views=1).prob_safe.ravel()[idx]
+                for j, (f, idx) in enumerate(tqdm(frames, desc=f"{name}: {Path(c).parent.name}"))
+            ])  # fmt: skip
+            a = auroc(p, lab)
+            row["models"][c] = {"auroc": a, "share": (a - 0.5) / (row["ceiling_4"] - 0.5)}
+        rows.append(row)
+    cols = " | ".join(f"`{c}` AUROC (share of 1/4)" for c in args.checkpoints)
+    lines = [
+        "# Site difficulty: grid ceilings and models on the same pixels",
+        "",
+        "`python scripts/site_difficulty.py --checkpoints " + " ".join(args.checkpoints)
+        + "".join(f' --set "{n}={",".join(r)}"' for n, r in sets)
+        + f" --samples {args.samples} --pixels {args.pixels}`",
+        "",
+        f"{args.pixels} labelled pixels a frame (the seeded sample of checkpoint_pairs.py), "
+        f"T = {args.samples}, one view; share: (AUROC - 0.5) / (1/4 ceiling - 0.5).",
+        "",
+        "| set (frames, scenes) | safe prior | median GSD (m) | 1/8 ceiling | 1/4 ceiling | "
+        + cols + " |",
+        "|---|---:|---:|---:|---:|" + "---:|" * len(args.checkpoints),
+    ]  # fmt: skip
+    for r in rows:
+        ms = " | ".join(f"{m['auroc']:.4f} ({m['share']:.2f})" for m in r["models"].values())
+        lines.append(f"| {r['set']} ({r['frames']}, {r['scenes']}) | {r['safe_prior']:.3f} | "
+                     f"{r['gsd_median_m']:.3f} | {r['ceiling_8']:.4f} | {r['ceiling_4']:.4f} | "
+                     f"{ms} |")  # fmt: skip
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, ("\n".join(lines) + "\n").encode())
+    write_atomic(out.with_suffix(".json"), json.dumps(
+        {"checkpoints": args.checkpoints, "sets": dict(sets), "samples": args.samples,
+         "pixels": args.pixels, "rows": rows}, indent=2).encode())  # fmt: skip
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Held-out terrain of one site with some of another site's preset fields: which statistic
+makes a site hard for the image?
+
+    python scripts/site_swap.py --out runs/site_swap
+
+Renders, for each swap of ``SWAPS``, the validation protocol of scripts/site_oracle.sh (seed
+2, 96 frames over 48 terrains, 2 frames a scene, 256 px, the ``ocams`` look) of the host site
+with the named preset fields taken from the donor site (``terrain.SITES``, patched inside the
+call only, so one worker: spawned workers would not see the patch). The same seed gives the
+same poses and suns as the unswapped set, so the two differ in the swapped fields' terrain
+alone. Score them with scripts/site_difficulty.py. Each set resumes like ``bennu-hd
+generate``; ``OUT/swaps.json`` records what each set swapped. Sandpiper is not used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from realism_frontier import overridden_sites  # noqa: E402
+
+from hd_gym import terrain  # noqa: E402
+from hd_gym.dataset import generate_dataset  # noqa: E402
+from hd_gym.files import write_atomic  # noqa: E402
+
+BOULDERS = ("boulder_density_gt1m", "boulder_sfd_index_small", "boulder_d_max_m", "burial_range")
+# name: (host site, donor site, fields)
+SWAPS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "kingfisher_osprey_boulders": ("kingfisher", "osprey", BOULDERS),
+    "osprey_kingfisher_boulders": ("osprey", "kingfisher", BOULDERS),
+    "osprey_no_landmark": ("osprey", "kingfisher", ("landmark_boulder_d_m",)),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--only", nargs="+", choices=sorted(SWAPS), default=sorted(SWAPS))
+    args = ap.parse_args()
+    record = {}
+    for name in args.only:
+        host, donor, fields = SWAPS[name]
+        ov = {f: getattr(terrain.SITES[donor], f) for f in fields}
+        with overridden_sites([host], ov):
+            generate_dataset(args.out / name, site=host, frames=96, seed=2, frames_per_scene=2,
+                             look="ocams", progress=True)  # fmt: skip
+        record[name] = {"host": host, "donor": donor, "overrides": ov}
+    write_atomic(args.out / "swaps.json", json.dumps(record, indent=2).encode())
+
+
+if __name__ == "__main__":
+    main()

@@ -63,14 +63,29 @@ def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray
     return frames, np.concatenate(labels), np.concatenate(frame_of), np.concatenate(scene_of)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def common_args(ap: argparse.ArgumentParser, pixels: int) -> None:
+    """The options shared with scripts/site_difficulty.py: checkpoints, sets, out, samples,
+    pixels (default ``pixels``)."""
     ap.add_argument("--checkpoints", nargs="+", required=True, metavar="PT")
     ap.add_argument("--set", action="append", required=True, metavar="NAME=DIRS", dest="sets")
     ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
-    ap.add_argument("--views", type=int, default=1, help="dihedral views (perception.mc)")
     ap.add_argument("--samples", type=int, default=8, help="MC passes")
-    ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
+    ap.add_argument("--pixels", type=int, default=pixels, help="labelled pixels sampled a frame")
+
+
+def predict(model, frames: list, samples: int, views: int, desc: str) -> np.ndarray:
+    """MC-mean P(safe) at the sampled pixels of ``frames``, frame ``j``'s masks seeded with j."""
+    return np.concatenate([
+        mc_predict(model, model_input(model, f.image, f.metadata), samples, seed=j,
+                   views=views).prob_safe.ravel()[idx]
+        for j, (f, idx) in enumerate(tqdm(frames, desc=desc))
+    ])  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common_args(ap, pixels=4000)
+    ap.add_argument("--views", type=int, default=1, help="dihedral views (perception.mc)")
     ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
     ap.add_argument("--by", choices=("frame", "scene"), default="frame",
                     help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
@@ -86,14 +101,9 @@ def main() -> None:
         k = len(frames)
         probs = []
         for c, model in zip(args.checkpoints, models, strict=True):
-            p = [
-                mc_predict(
-                    model, model_input(model, f.image, f.metadata), args.samples, seed=j,
-                    views=args.views,
-                ).prob_safe.ravel()[idx]
-                for j, (f, idx) in enumerate(tqdm(frames, desc=f"{name}: {Path(c).name}"))
-            ]  # fmt: skip
-            probs.append(np.concatenate(p))
+            probs.append(
+                predict(model, frames, args.samples, args.views, f"{name}: {Path(c).name}")
+            )
         base = auroc(probs[0], lab)
         for c, p in zip(args.checkpoints, probs, strict=True):
             a = auroc(p, lab)

@@ -23,14 +23,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from checkpoint_pairs import _parse_set, _sample  # noqa: E402
+from checkpoint_pairs import _parse_set, _sample, common_args, predict  # noqa: E402
 
 from hd_gym.files import write_atomic  # noqa: E402
-from perception.condition import model_input  # noqa: E402
-from perception.mc import mc_predict  # noqa: E402
 from perception.metrics import auroc, grid_ceiling  # noqa: E402
 from perception.train import load_checkpoint  # noqa: E402
 
@@ -60,11 +57,7 @@ def _cell(m: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoints", nargs="+", required=True, metavar="PT")
-    ap.add_argument("--set", action="append", required=True, metavar="NAME=DIRS", dest="sets")
-    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
-    ap.add_argument("--samples", type=int, default=8, help="MC passes")
-    ap.add_argument("--pixels", type=int, default=1500, help="labelled pixels sampled a frame")
+    common_args(ap, pixels=1500)
     ap.add_argument("--boot", type=int, default=0, help="scene resamples for intervals (0: none)")
     args = ap.parse_args()
     sets = [_parse_set(s) for s in args.sets]
@@ -83,11 +76,7 @@ def main() -> None:
                "gsd_median_m": float(np.median([f.metadata["gsd_m"] for f, _ in frames])),
                "ceiling_8": auroc(c8, lab), "ceiling_4": auroc(c4, lab), "models": {}}  # fmt: skip
         for c, model in zip(args.checkpoints, models, strict=True):
-            p = np.concatenate([
-                mc_predict(model, model_input(model, f.image, f.metadata), args.samples,
-                           seed=j, views=1).prob_safe.ravel()[idx]
-                for j, (f, idx) in enumerate(tqdm(frames, desc=f"{name}: {Path(c).parent.name}"))
-            ])  # fmt: skip
+            p = predict(model, frames, args.samples, 1, f"{name}: {Path(c).parent.name}")
             a = auroc(p, lab)
             row["models"][c] = {"auroc": a, "share": (a - 0.5) / (row["ceiling_4"] - 0.5)}
             if args.boot:

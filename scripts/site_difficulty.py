@@ -11,8 +11,8 @@ frame): the safe prior, the median GSD, the AUROC of the 1/8- and 1/4-grid ceili
 what an oracle on that output grid scores) and, for each checkpoint, the AUROC of its MC-mean
 P(safe) (T = ``--samples``, frame k's masks seeded with k) and its share of the way from 0.5
 to the 1/4 ceiling; with ``--boot N``, 95 % intervals of both from N resamples of the scenes
-(a terrain's frames together). A site whose ceilings are as high as another's but whose models score
-lower is hard for the image, not for the output grid.
+(a terrain's frames together). A site whose ceilings are as high as another's but whose
+models score lower is hard for the image, not for the output grid.
 """
 
 from __future__ import annotations

@@ -7,9 +7,11 @@ Renders, for each swap of ``SWAPS``, the validation protocol of scripts/site_ora
 2, 96 frames over 48 terrains, 2 frames a scene, 256 px, the ``ocams`` look) of the host site
 with the named preset fields taken from the donor site (``terrain.SITES``, patched inside the
 call only, so one worker: spawned workers would not see the patch). The same seed gives the
-same poses and suns as the unswapped set, so the two differ in the swapped fields' terrain
-alone. Score them with scripts/site_difficulty.py. Each set resumes like ``bennu-hd
-generate``; ``OUT/swaps.json`` records what each set swapped. Sandpiper is not used.
+same scenes, poses and suns as the unswapped set (the camera's altitude follows the terrain by
+millimetres), so the two differ in the swapped fields' terrain alone. Score them with
+scripts/site_difficulty.py. ``OUT/NAME.swap.json`` records what set ``OUT/NAME`` swapped, written
+before its frames; the manifest does not know the patch, so a set resumes like ``bennu-hd generate``
+only when its record matches, and is refused otherwise. Sandpiper is not used.
 """
 
 from __future__ import annotations
@@ -40,15 +42,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--only", nargs="+", choices=sorted(SWAPS), default=sorted(SWAPS))
     args = ap.parse_args()
-    record = {}
     for name in args.only:
         host, donor, fields = SWAPS[name]
         ov = {f: getattr(terrain.SITES[donor], f) for f in fields}
+        record = json.dumps({"host": host, "donor": donor, "overrides": ov}, indent=2)
+        path = args.out / f"{name}.swap.json"
+        if path.exists() and path.read_text() != record:
+            raise SystemExit(f"{path} records another swap than {name!r} now names: remove "
+                             "that record and its set, or write into another --out")  # fmt: skip
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, record.encode())
         with overridden_sites([host], ov):
             generate_dataset(args.out / name, site=host, frames=96, seed=2, frames_per_scene=2,
                              look="ocams", progress=True)  # fmt: skip
-        record[name] = {"host": host, "donor": donor, "overrides": ov}
-    write_atomic(args.out / "swaps.json", json.dumps(record, indent=2).encode())
 
 
 if __name__ == "__main__":

@@ -37,24 +37,38 @@ SWAPS: dict[str, tuple[str, str, tuple[str, ...]]] = {
 }
 
 
+def render_swap(out: Path, name: str, *, frames: int = 96, size: int = 256,
+                progress: bool = True) -> Path:  # fmt: skip
+    """Render swap ``name`` of ``SWAPS`` into ``out/name`` (seed 2, 2 frames a scene, the
+    ``ocams`` look), after writing its record ``out/name.swap.json``; returns the set's path.
+    A record that names another swap is refused (ValueError), so a set never resumes under
+    another patch."""
+    if name not in SWAPS:
+        raise ValueError(f"unknown swap {name!r}: choose one of {sorted(SWAPS)}")
+    host, donor, fields = SWAPS[name]
+    ov = {f: getattr(terrain.SITES[donor], f) for f in fields}
+    record = json.dumps({"host": host, "donor": donor, "overrides": ov}, indent=2)
+    path = out / f"{name}.swap.json"
+    if path.exists() and path.read_text() != record:
+        raise ValueError(f"{path} records another swap than {name!r} now names: remove "
+                         "that record and its set, or write into another --out")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, record.encode())
+    with overridden_sites([host], ov):
+        return generate_dataset(out / name, site=host, frames=frames, seed=2, size=size,
+                                frames_per_scene=2, look="ocams", progress=progress)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--only", nargs="+", choices=sorted(SWAPS), default=sorted(SWAPS))
     args = ap.parse_args()
     for name in args.only:
-        host, donor, fields = SWAPS[name]
-        ov = {f: getattr(terrain.SITES[donor], f) for f in fields}
-        record = json.dumps({"host": host, "donor": donor, "overrides": ov}, indent=2)
-        path = args.out / f"{name}.swap.json"
-        if path.exists() and path.read_text() != record:
-            raise SystemExit(f"{path} records another swap than {name!r} now names: remove "
-                             "that record and its set, or write into another --out")  # fmt: skip
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_atomic(path, record.encode())
-        with overridden_sites([host], ov):
-            generate_dataset(args.out / name, site=host, frames=96, seed=2, frames_per_scene=2,
-                             look="ocams", progress=True)  # fmt: skip
+        try:
+            render_swap(args.out, name)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
 
 
 if __name__ == "__main__":

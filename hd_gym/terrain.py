@@ -104,7 +104,9 @@ class SitePreset:
       height (0 disables); ``boulder_texture_m`` is the RMS height difference at one-cell
       lag of the texture on boulder surfaces; ``boulder_knob_amp`` (0 = off) the amplitude,
       as a fraction of the boulder's vertical semi-axis, of a knobbly relief of 8 plane waves
-      of 0.5-2.5 cycles per semi-axis on boulders spanning >= 3 cells (less faceted faces).
+      of 0.5-2.5 cycles per semi-axis on boulders spanning >= 3 cells (less faceted faces);
+      ``boulder_stack_fraction`` (0 = off) the share of boulders that rest on the surface
+      already stamped beneath their centre (larger boulders) instead of on the fines.
     * albedo (relative normal albedo, mean ~1; the shading only, drawn from its own random
       stream, so no value changes the elevation or a label): each boulder lognormal with
       ``albedo_boulder_sigma``, a share ``albedo_bright_fraction`` of them brighter by
@@ -159,6 +161,7 @@ class SitePreset:
     boulder_texture_m: float = 0.005
     embedding_d_m: float = 0.6
     boulder_knob_amp: float = 0.0
+    boulder_stack_fraction: float = 0.0
     albedo_boulder_sigma: float = 0.3
     albedo_bright_fraction: float = 0.06
     albedo_bright_factor: float = 1.6
@@ -403,6 +406,7 @@ def _validated(p: SitePreset) -> SitePreset:
     need(q.landmark_boulder_d_m >= 0, "landmark_boulder_d_m must be >= 0 (0 for none)")
     need(q.boulder_texture_m >= 0, "boulder_texture_m must be >= 0")
     need(0 <= q.boulder_knob_amp <= 0.5, "boulder_knob_amp must be in [0, 0.5]")
+    need(0.0 <= q.boulder_stack_fraction <= 1.0, "boulder_stack_fraction must be in [0, 1]")
     need(q.embedding_d_m >= 0, "embedding_d_m must be >= 0 (0 disables embedding)")
     need(q.albedo_boulder_sigma >= 0, "albedo_boulder_sigma must be >= 0")
     need(0.0 <= q.albedo_bright_fraction <= 1.0, "albedo_bright_fraction must be in [0, 1]")
@@ -791,10 +795,12 @@ def _boulder_params(
     extent: float,
     res: float,
     pond_at: Any,
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """(basic (N, 9), number M of detailed boulders, detail (M, _DETAIL_COLS)), largest first.
+) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """(basic (N, 9), number M of detailed boulders, detail (M, _DETAIL_COLS), stack (N,)),
+    largest first.
 
-    The detailed boulders (spanning >= 3 cells) are the first M rows of ``basic``.
+    The detailed boulders (spanning >= 3 cells) are the first M rows of ``basic``; ``stack``
+    is 1 for a boulder resting on the surface stamped before it, else 0.
     """
     keep_mean = 1.0 - p.smooth_patch_fraction * (1.0 - p.smooth_patch_boulder_factor)
     area = extent * extent / max(keep_mean, 1e-6)
@@ -890,12 +896,18 @@ def _boulder_params(
             detail[:, o + 4 * k + 1] = 2.0 * math.pi * k_mag[:, k] * np.sin(k_dir[:, k])
             detail[:, o + 4 * k + 2] = k_phase[:, k]
             detail[:, o + 4 * k + 3] = amp[:, k]
-    return basic, m, detail
+    stack = np.zeros(order.size)
+    if p.boulder_stack_fraction > 0:  # drawn after the knobs: off, no draw changes
+        stack = (rng.random(order.size) < p.boulder_stack_fraction).astype(np.float64)
+    return basic, m, detail, stack
 
 
 @njit(cache=True)
-def _stamp_boulders(ground, surf, label, res, x0, y0, basic, n_detail, detail):
-    """Stamp boulders onto ``surf`` (max-combine); ``label`` gets the winning index."""
+def _stamp_boulders(ground, surf, label, res, x0, y0, basic, n_detail, detail, stack):
+    """Stamp boulders onto ``surf`` (max-combine); ``label`` gets the winning index.
+
+    Boulder ``n`` rests on ``ground`` at its centre, or on ``surf`` as stamped so far (the
+    larger boulders) where ``stack[n]`` is nonzero."""
     h, w = ground.shape
     n_edge = _N_EDGES
     n_harm = _N_HARM
@@ -913,7 +925,8 @@ def _stamp_boulders(ground, surf, label, res, x0, y0, basic, n_detail, detail):
         inv_pe = 1.0 / pe
         det = n < n_detail
         reach = a * (_DETAIL_RMAX if det else 1.0)
-        # ground height at the centre (bilinear, clamped to the grid)
+        # height of the bed at the centre (bilinear, clamped to the grid)
+        bed = surf if stack[n] != 0.0 else ground
         fx = min(max((cx - x0) / res, 0.0), w - 1.0)
         fy = min(max((cy - y0) / res, 0.0), h - 1.0)
         jx = min(int(fx), w - 2) if w > 1 else 0
@@ -923,10 +936,10 @@ def _stamp_boulders(ground, surf, label, res, x0, y0, basic, n_detail, detail):
         jx1 = min(jx + 1, w - 1)
         iy1 = min(iy + 1, h - 1)
         g0 = (
-            ground[iy, jx] * (1.0 - tx) * (1.0 - ty)
-            + ground[iy, jx1] * tx * (1.0 - ty)
-            + ground[iy1, jx] * (1.0 - tx) * ty
-            + ground[iy1, jx1] * tx * ty
+            bed[iy, jx] * (1.0 - tx) * (1.0 - ty)
+            + bed[iy, jx1] * tx * (1.0 - ty)
+            + bed[iy1, jx] * (1.0 - tx) * ty
+            + bed[iy1, jx1] * tx * ty
         )
         j0 = max(0, int(math.ceil((cx - reach - x0) / res)))
         j1 = min(w - 1, int(math.floor((cx + reach - x0) / res)))
@@ -1093,11 +1106,11 @@ def generate_layers(
         ii = np.clip(np.rint((py - y0) / res).astype(np.int64), 0, n - 1)
         return pond[ii, jj]
 
-    basic, n_detail, detail = _boulder_params(rng_boulder, preset, extent, res, pond_at)
+    basic, n_detail, detail, stack = _boulder_params(rng_boulder, preset, extent, res, pond_at)
     surf = ground.copy()
     label = np.full(shape, -1, dtype=np.int32)
     if basic.shape[0]:
-        _stamp_boulders(ground, surf, label, res, x0, y0, basic, int(n_detail), detail)
+        _stamp_boulders(ground, surf, label, res, x0, y0, basic, int(n_detail), detail, stack)
     if preset.boulder_texture_m > 0 and basic.shape[0]:
         _, tex = _fbm(rng_tex, shape, res, 0.6, split_m=0.5)
         nu = _rms_deviation(tex, 1)

@@ -504,3 +504,49 @@ def test_boulder_knobs_change_only_the_boulders() -> None:
     assert ((plain.label >= 0) | (on.label >= 0))[changed].all()
     with pytest.raises(ValueError, match="boulder_knob_amp"):
         generate_layers("kingfisher", 2, extent_m=12.8, boulder_knob_amp=0.9)
+
+
+def test_stacked_boulder_rests_on_the_one_beneath() -> None:
+    """Two round boulders with one centre on a flat bed: unstacked, the small one hides inside
+    the large one; stacked, its top sits at the large one's top plus its own height."""
+    from hd_gym.terrain import _BASIC_COLS, _DETAIL_COLS, _stamp_boulders
+
+    n, res = 41, 0.05
+    x0 = y0 = -0.5 * (n - 1) * res
+    basic = np.zeros((2, _BASIC_COLS))
+    # cx, cy, a, b, c, cos, sin, off (top = bed + c * (1 + off)), profile exponent
+    basic[0] = [0.0, 0.0, 0.8, 0.8, 0.4, 1.0, 0.0, 0.0, 2.0]
+    basic[1] = [0.0, 0.0, 0.2, 0.2, 0.1, 1.0, 0.0, 0.0, 2.0]
+    top = {}
+    for flag in (0.0, 1.0):
+        ground = np.full((n, n), 1.5)
+        surf = ground.copy()
+        label = np.full((n, n), -1, dtype=np.int32)
+        stack = np.array([0.0, flag])
+        _stamp_boulders(ground, surf, label, res, x0, y0, basic, 0, np.zeros((0, _DETAIL_COLS)),
+                        stack)  # fmt: skip
+        c = n // 2
+        top[flag] = (surf[c, c], label[c, c])
+    assert top[0.0] == (pytest.approx(1.5 + 0.4), 0)
+    assert top[1.0] == (pytest.approx(1.5 + 0.4 + 0.1), 1)
+
+
+def test_stacking_only_raises_boulder_cells() -> None:
+    """``boulder_stack_fraction`` is drawn after every other boulder parameter: off, the DEM
+    is the one of before; on, the bed under a stacked boulder is at least the ground, so no
+    cell falls, the fines keep their heights and the boulders their count."""
+    from hd_gym.terrain import generate_layers
+
+    plain = generate_layers("osprey", 3, extent_m=12.8)
+    off = generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=0.0)
+    on = generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=1.0)
+    assert np.array_equal(plain.dem.elevation, off.dem.elevation)
+    assert plain.dem.meta["n_boulders"] == on.dem.meta["n_boulders"]
+    assert np.array_equal(plain.ground, on.ground)
+    changed = plain.dem.elevation != on.dem.elevation
+    assert changed.mean() > 0.001
+    # every bed is at least the ground, the texture is the same field: nothing falls
+    assert (on.dem.elevation >= plain.dem.elevation).all()
+    assert ((plain.label >= 0) | (on.label >= 0))[changed].all()
+    with pytest.raises(ValueError, match="boulder_stack_fraction"):
+        generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=1.5)

@@ -22,8 +22,9 @@ frame, sun ``--sun``, default 20-80 deg, the `ocams` relief):
    each site's labelled pixels (slope & roughness, the 35 cm lander).
 
 Beside the geometry rungs, a few rows change the albedo alone (``albedo-*``), which moves
-no label, so their safe fraction is the presets', and one (``sfd2.9-emb0.2-x2``) takes the
-densest boulders with the ponds kept. ``--sun LO HI`` renders another sun band;
+no label, so their safe fraction is the presets', one (``sfd2.9-emb0.2-x2``) takes the
+densest boulders with the ponds kept, and two (``*-stack``) let every clast rest on the
+boulders beneath it (``boulder_stack_fraction`` 1). ``--sun LO HI`` renders another sun band;
 the report lists every band measured in OUT, and the figure draws the geometry rungs of each
 band as a line (classifier against the mean safe fraction).
 
@@ -98,6 +99,10 @@ LADDER |= {
     "albedo-families": FAMILIES,
     "albedo-both": DARK_FINES | FAMILIES,
     "sfd2.9-emb0.2-noponds-x2-albedo": LADDER["sfd2.9-emb0.2-noponds-x2"] | DARK_FINES | FAMILIES,
+    # clasts resting on the boulders beneath them instead of hiding inside them
+    "presets-stack": {"boulder_stack_fraction": 1.0},
+    "sfd2.9-emb0.2-noponds-x2-stack": LADDER["sfd2.9-emb0.2-noponds-x2"]
+    | {"boulder_stack_fraction": 1.0},
     # the densest boulders with the ponds kept: how much of the safe ground the ponds hold
     "sfd2.9-emb0.2-x2": {
         "boulder_sfd_index_small": 2.9,

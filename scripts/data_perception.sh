@@ -16,8 +16,10 @@
 #
 # Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
 # epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
-# training (5,400 iterations, alone), as the candidate. With SANDPIPER=1 it then reports the
-# run on Sandpiper's ocams renders (the candidate's test set), once.
+# training (5,400 iterations, alone), as the candidate; LENGTH=2 took 168 min of training over
+# three sittings. With SANDPIPER=1 it then reports the run on Sandpiper's ocams renders (the
+# candidate's test set), once. SHIP=1 packages best.pt as
+# perception/weights/bicnet_ocams_x${FACTOR}${suffix}.pt, predicting with 8 dihedral views.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin/bennu-hd}
@@ -51,4 +53,13 @@ if [ -n "${SANDPIPER:-}" ]; then
         --look ocams --workers "$WORKERS"
     "$BIN" evaluate --checkpoint "$OUT/best.pt" --data "$VAL/sandpiper" --out "$OUT/eval" \
         --samples 8 --seed 0
+fi
+if [ -n "${SHIP:-}" ]; then  # a packaged candidate (not the default: it reads ocams frames only)
+    commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+    ship="perception/weights/bicnet_ocams_x$FACTOR$suffix.pt"
+    "$BIN" ship-checkpoint "$OUT/best.pt" --out "$ship" \
+        --provenance "FACTOR=$FACTOR LENGTH=$LENGTH bash scripts/data_perception.sh (commit $commit): the ocams candidate's regime (hires, lr 3e-3, dropout 0.1, batch 8) on $frames ocams frames a site of Nightingale, Kingfisher and Osprey for $epochs epochs, best.pt by validation AUROC on the held-out seed 1, never on Sandpiper; reads ocams-look frames only"
+    "$BIN" views "$ship" --views 8 --out "$ship" \
+        --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
+        --val "$VAL/nightingale_val" "$VAL/kingfisher_val" "$VAL/osprey_val"
 fi

@@ -88,7 +88,11 @@ def test_a_random_official_bicnet_fails_its_bar(frames, seed: int) -> None:
 # on their legacy renders (0.41 on the legacy validation frames), so it is held to the
 # default's bar on frames of its look. It is not meant for legacy frames, and says so: it records
 # its look, and predicts with the 8 dihedral views chosen on validation.
-OCAMS = Path(__file__).resolve().parents[1] / "perception" / "weights" / "bicnet_ocams_lr3e-3.pt"
+# The same regime on four times the frames for twice the schedule (scripts/data_perception.sh,
+# bicnet_ocams_x4_len2.pt, 0.890 on these frames) is held to the same bar.
+WEIGHTS = Path(__file__).resolve().parents[1] / "perception" / "weights"
+OCAMS = WEIGHTS / "bicnet_ocams_lr3e-3.pt"
+OCAMS_CANDIDATES = [OCAMS, WEIGHTS / "bicnet_ocams_x4_len2.pt"]
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +100,9 @@ def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
     return _render(tmp_path_factory.mktemp("skill_ocams"), "ocams")
 
 
-def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames) -> None:
-    model, meta = load_checkpoint(OCAMS)
+@pytest.mark.parametrize("path", OCAMS_CANDIDATES, ids=lambda p: p.stem)
+def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames, path: Path) -> None:
+    model, meta = load_checkpoint(path)
     assert model.head == "hires" and model.views == 8 and meta["looks"] == ["ocams"]
     got = _auroc(model, ocams_frames)
     assert got >= SKILL_AUROC, (got, meta.get("provenance"))

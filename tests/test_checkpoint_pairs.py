@@ -9,7 +9,6 @@ table names every setting that was changed.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _scripts import load_script
 
 from hd_gym.dataset import Dataset, generate_dataset
 from perception.metrics import IGNORE_LABEL
@@ -28,10 +28,7 @@ OFFICIAL = ROOT / "perception" / "weights" / "bicnet_official.pt"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("checkpoint_pairs", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("checkpoint_pairs")
 
 
 @pytest.fixture(scope="module")

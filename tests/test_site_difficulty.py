@@ -7,20 +7,13 @@ differences between scenes, and on sets that do not share their scenes.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "site_difficulty.py"
+from _scripts import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("site_difficulty", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("site_difficulty")
 
 
 def _brute_auroc(p: np.ndarray, lab: np.ndarray) -> float:

@@ -8,25 +8,21 @@ and a mismatched record refused.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _scripts import load_script
 
 from hd_gym import terrain
 from hd_gym.dataset import Dataset, generate_dataset
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "site_swap.py"
 SWAP = "kingfisher_osprey_boulders"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("site_swap", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("site_swap")
 
 
 @pytest.fixture(scope="module")

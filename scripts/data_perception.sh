@@ -56,10 +56,7 @@ if [ -n "${SANDPIPER:-}" ]; then
 fi
 if [ -n "${SHIP:-}" ]; then  # a packaged candidate (not the default: it reads ocams frames only)
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-    ship="perception/weights/bicnet_ocams_x$FACTOR$suffix.pt"
-    "$BIN" ship-checkpoint "$OUT/best.pt" --out "$ship" \
-        --provenance "FACTOR=$FACTOR LENGTH=$LENGTH bash scripts/data_perception.sh (commit $commit): the ocams candidate's regime (hires, lr 3e-3, dropout 0.1, batch 8) on $frames ocams frames a site of Nightingale, Kingfisher and Osprey for $epochs epochs, best.pt by validation AUROC on the held-out seed 1, never on Sandpiper; reads ocams-look frames only"
-    "$BIN" views "$ship" --views 8 --out "$ship" \
-        --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
-        --val "$VAL/nightingale_val" "$VAL/kingfisher_val" "$VAL/osprey_val"
+    BIN="$BIN" bash scripts/ship_ocams.sh "$OUT/best.pt" \
+        "perception/weights/bicnet_ocams_x$FACTOR$suffix.pt" "$DATA" "$VAL" \
+        "FACTOR=$FACTOR LENGTH=$LENGTH bash scripts/data_perception.sh (commit $commit): the ocams candidate's regime (hires, lr 3e-3, dropout 0.1, batch 8) on $frames ocams frames a site of Nightingale, Kingfisher and Osprey for $epochs epochs, best.pt by validation AUROC on the held-out seed 1, never on Sandpiper; reads ocams-look frames only"
 fi

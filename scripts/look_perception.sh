@@ -44,10 +44,7 @@ if [ -n "${SANDPIPER:-}" ]; then
 fi
 if [ -n "${SHIP:-}" ]; then  # the packaged candidate (not the default: it reads ocams frames only)
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-    "$BIN" ship-checkpoint "$OUT/best.pt" --out perception/weights/bicnet_ocams_lr3e-3.pt \
-        --provenance "bash scripts/look_perception.sh (commit $commit): the candidate regime (hires, lr 3e-3, dropout 0.1) on NKO datasets rendered with --look ocams, best.pt by validation AUROC on their held-out seeds; reads ocams-look frames only"
-    "$BIN" views perception/weights/bicnet_ocams_lr3e-3.pt --views 8 \
-        --out perception/weights/bicnet_ocams_lr3e-3.pt \
-        --train "$DATA/nightingale" "$DATA/kingfisher" "$DATA/osprey" \
-        --val "$DATA/nightingale_val" "$DATA/kingfisher_val" "$DATA/osprey_val"
+    BIN="$BIN" bash scripts/ship_ocams.sh "$OUT/best.pt" perception/weights/bicnet_ocams_lr3e-3.pt \
+        "$DATA" "$DATA" \
+        "bash scripts/look_perception.sh (commit $commit): the candidate regime (hires, lr 3e-3, dropout 0.1) on NKO datasets rendered with --look ocams, best.pt by validation AUROC on their held-out seeds; reads ocams-look frames only"
 fi

@@ -15,6 +15,11 @@ together, since they are not independent; paired: the same resample for both)::
         --set "70-80=runs/data_sun80/nightingale_hisun,runs/data_sun80/kingfisher_hisun" \\
         --out docs/results/sun80_pairs.md
 
+With ``--ensemble`` one more row pools the checkpoints as one model at the same cost: each
+checkpoint draws ``T / n`` of the MC passes (frame ``j``'s masks seeded with ``j``, as for one
+checkpoint) and their P(safe) is averaged, the MC mean of a dropout ensemble spread over the
+members.
+
 About 20 s per checkpoint and 32 frames on 2 cores at 256 px (T = 8, one view).
 """
 
@@ -89,9 +94,17 @@ def main() -> None:
     ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
     ap.add_argument("--by", choices=("frame", "scene"), default="frame",
                     help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
+    ap.add_argument("--ensemble", action="store_true",
+                    help="add the checkpoints pooled, T / n passes each")  # fmt: skip
     args = ap.parse_args()
     if len(args.checkpoints) < 2:
         raise SystemExit("--checkpoints: give at least two (the first is the reference)")
+    n = len(args.checkpoints)
+    if args.ensemble and args.samples % n:
+        raise SystemExit(
+            f"--ensemble: --samples {args.samples} must be a multiple of the {n} checkpoints, "
+            "so that each draws the same number of MC passes"
+        )
     sets = [_parse_set(s) for s in args.sets]
     models = [load_checkpoint(c)[0] for c in args.checkpoints]
 
@@ -104,8 +117,15 @@ def main() -> None:
             probs.append(
                 predict(model, frames, args.samples, args.views, f"{name}: {Path(c).name}")
             )
+        names = list(args.checkpoints)
+        if args.ensemble:
+            names.append(f"ensemble of the {n}, T = {args.samples // n} each")
+            probs.append(np.mean([
+                predict(model, frames, args.samples // n, args.views, f"{name}: member {i + 1}")
+                for i, model in enumerate(models)
+            ], axis=0))  # fmt: skip
         base = auroc(probs[0], lab)
-        for c, p in zip(args.checkpoints, probs, strict=True):
+        for c, p in zip(names, probs, strict=True):
             a = auroc(p, lab)
             row = {"set": name, "checkpoint": c, "frames": k, "scenes": int(sc.max()) + 1,
                    "auroc": a}  # fmt: skip
@@ -127,6 +147,7 @@ def main() -> None:
             for k in ("samples", "pixels", "boot", "by")
             if getattr(args, k) != ap.get_default(k)
         )  # the settings that were changed
+        + (" --ensemble" if args.ensemble else "")
         + "`",
         "",
         f"T = {args.samples} MC passes, {args.views} view(s), {args.pixels} labelled pixels a "
@@ -145,7 +166,8 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
-        {"checkpoints": args.checkpoints, "sets": dict(sets), "views": args.views, "rows": rows},
+        {"checkpoints": args.checkpoints, "sets": dict(sets), "views": args.views,
+         "ensemble": args.ensemble, "rows": rows},
         indent=2,
     ).encode())  # fmt: skip
     print("\n".join(lines))

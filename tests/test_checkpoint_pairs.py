@@ -126,3 +126,41 @@ def test_pairs_auroc_is_the_pooled_auroc_of_the_mc_mean(two_sets, tmp_path) -> N
             for j, (f, idx) in enumerate(frames)
         ])  # fmt: skip
         assert row["auroc"] == pytest.approx(_pair_count_auroc(p, lab), abs=1e-9)
+
+
+def test_ensemble_row_averages_each_member_at_its_share_of_the_passes(two_sets, tmp_path) -> None:
+    """``--ensemble``: the last row is the pair-count AUROC of the members' MC means averaged,
+    each member predicted here at T / n passes (frame k's masks seeded with k), and a T that
+    the members cannot share evenly is refused with a message that says so."""
+    from perception.condition import model_input
+    from perception.mc import mc_predict
+    from perception.train import load_checkpoint
+
+    a, _ = two_sets
+    out = tmp_path / "ens.md"
+    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(OFFICIAL), str(DEFAULT),
+                    "--set", f"a={a}", "--out", str(out), "--samples", "4", "--pixels", "60",
+                    "--ensemble"], check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    doc = json.loads(out.with_suffix(".json").read_text())
+    rows = doc["rows"]
+    assert doc["ensemble"] is True and len(rows) == 3
+    assert rows[2]["checkpoint"] == "ensemble of the 2, T = 2 each"
+    frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
+    members = []
+    for path in (OFFICIAL, DEFAULT):
+        model = load_checkpoint(path)[0]
+        members.append(np.concatenate([
+            mc_predict(model, model_input(model, f.image, f.metadata), 2, seed=j, views=1)
+            .prob_safe.ravel()[idx]
+            for j, (f, idx) in enumerate(frames)
+        ]))  # fmt: skip
+    pooled = (members[0] + members[1]) / 2
+    assert rows[2]["auroc"] == pytest.approx(_pair_count_auroc(pooled, lab), abs=1e-9)
+    assert rows[2]["diff"] == pytest.approx(rows[2]["auroc"] - rows[0]["auroc"], abs=1e-12)
+    assert "--ensemble" in out.read_text().splitlines()[2]
+
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(OFFICIAL),
+                          str(DEFAULT), "--set", f"a={a}", "--out", str(tmp_path / "bad.md"),
+                          "--samples", "3", "--ensemble"], capture_output=True, text=True,
+                         cwd=ROOT)  # fmt: skip
+    assert bad.returncode != 0 and "multiple of the 2 checkpoints" in bad.stderr

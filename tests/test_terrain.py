@@ -532,13 +532,14 @@ def test_stacked_boulder_rests_on_the_one_beneath() -> None:
 
 
 def test_stacking_only_raises_boulder_cells() -> None:
-    """``boulder_stack_fraction`` is drawn after every other boulder parameter: off, the DEM
-    is the one of before; on, the bed under a stacked boulder is at least the ground, so no
-    cell falls, the fines keep their heights and the boulders their count."""
+    """``boulder_stack_fraction`` is drawn after every other boulder parameter: a fraction so
+    small that it stacks nothing still draws, and leaves the DEM the one of before; on, the
+    bed under a stacked boulder is at least the ground, so no cell falls, the fines keep
+    their heights and the boulders their count."""
     from hd_gym.terrain import generate_layers
 
     plain = generate_layers("osprey", 3, extent_m=12.8)
-    off = generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=0.0)
+    off = generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=1e-12)
     on = generate_layers("osprey", 3, extent_m=12.8, boulder_stack_fraction=1.0)
     assert np.array_equal(plain.dem.elevation, off.dem.elevation)
     assert plain.dem.meta["n_boulders"] == on.dem.meta["n_boulders"]

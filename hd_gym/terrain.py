@@ -111,7 +111,10 @@ class SitePreset:
       stream, so no value changes the elevation or a label): each boulder lognormal with
       ``albedo_boulder_sigma``, a share ``albedo_bright_fraction`` of them brighter by
       ``albedo_bright_factor`` (Bennu's bright boulder family); the fines
-      ``albedo_fines`` with a per-cell lognormal speckle ``albedo_fines_sigma``.
+      ``albedo_fines`` with a per-cell lognormal speckle ``albedo_fines_sigma``; over both,
+      a smooth lognormal field (0 = off) of log-sd ``albedo_field_sigma`` and correlation
+      length ``albedo_field_scale_m`` (a Gaussian-filtered white field: metre-scale
+      patches of darker and brighter ground, as in Bennu's albedo maps).
     * craters: ``N(>D) ~ D^-crater_sfd_index`` with ``crater_density`` craters per 100 m^2
       above ``crater_d_min_m`` (up to ``crater_d_max_m``); depth (floor below the far
       field) and rim height as fractions of the diameter, drawn from the ranges.
@@ -167,6 +170,8 @@ class SitePreset:
     albedo_bright_factor: float = 1.6
     albedo_fines: float = 0.9
     albedo_fines_sigma: float = 0.45
+    albedo_field_sigma: float = 0.0
+    albedo_field_scale_m: float = 2.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict of every field (tuples become lists)."""
@@ -413,6 +418,8 @@ def _validated(p: SitePreset) -> SitePreset:
     need(q.albedo_bright_factor > 0, "albedo_bright_factor must be > 0")
     need(q.albedo_fines > 0, "albedo_fines must be > 0")
     need(q.albedo_fines_sigma >= 0, "albedo_fines_sigma must be >= 0")
+    need(q.albedo_field_sigma >= 0, "albedo_field_sigma must be >= 0 (0 disables the field)")
+    need(q.albedo_field_scale_m > 0, "albedo_field_scale_m must be > 0 (a length in metres)")
     return q
 
 
@@ -636,6 +643,25 @@ def crater_profile(
         return np.minimum(inner, outer)
     gap = np.maximum(k - np.abs(inner - outer), 0.0) / k
     return np.minimum(inner, outer) - 0.25 * k * gap * gap
+
+
+def smooth_field(
+    rng: np.random.Generator, shape: tuple[int, int], scale_cells: float
+) -> np.ndarray:
+    """Periodic Gaussian random field of zero mean and unit sd over the grid: white noise
+    filtered by a Gaussian kernel of sd ``scale_cells`` (its correlation length), then
+    standardised. A scale far below a cell returns the (standardised) white noise."""
+    if scale_cells <= 0:
+        raise ValueError(f"scale_cells must be > 0, got {scale_cells}")
+    h, w = shape
+    spec = np.fft.rfft2(rng.standard_normal(shape))
+    ky = np.fft.fftfreq(h)[:, None]
+    kx = np.fft.rfftfreq(w)[None, :]
+    spec *= np.exp(-2.0 * (np.pi * scale_cells) ** 2 * (kx**2 + ky**2))
+    field = np.fft.irfft2(spec, s=shape)
+    field -= field.mean()
+    sd = float(field.std())
+    return field / sd if sd > 0 else field
 
 
 def _fbm(
@@ -1150,6 +1176,10 @@ def generate_layers(
     speckle = rng_albedo.normal(0.0, preset.albedo_fines_sigma, shape)
     reg_alb = (preset.albedo_fines * np.exp(speckle)).astype(np.float32)
     albedo = np.where(label >= 0, b_alb[np.maximum(label, 0)], reg_alb) if nb else reg_alb
+    if preset.albedo_field_sigma > 0:  # drawn last: off, the albedo above is unchanged
+        field = smooth_field(rng_albedo, shape, preset.albedo_field_scale_m / res)
+        sig = preset.albedo_field_sigma
+        albedo = albedo * np.exp(sig * field - 0.5 * sig * sig)  # mean factor 1
 
     meta = {
         "version": TERRAIN_VERSION,

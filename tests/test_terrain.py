@@ -145,6 +145,7 @@ ALBEDO_OVERRIDES = [
     {"albedo_fines": 0.4},
     {"albedo_fines_sigma": 0.0},
     {"albedo_boulder_sigma": 0.9, "albedo_bright_fraction": 0.3, "albedo_bright_factor": 2.5},
+    {"albedo_field_sigma": 0.5, "albedo_field_scale_m": 0.5},
 ]
 
 
@@ -176,6 +177,36 @@ def test_albedo_settings_act_as_documented() -> None:
     bright = generate_layers("osprey", 1, **SMALL, albedo_boulder_sigma=0.0,
                              albedo_bright_fraction=1.0, albedo_bright_factor=3.0)  # fmt: skip
     assert np.allclose(bright.albedo[bright.label >= 0], 3.0)
+
+
+def test_smooth_field_has_the_gaussian_filter_correlation() -> None:
+    """White noise filtered by a Gaussian of sd s has the autocorrelation exp(-r^2 / (4 s^2))
+    (the kernel convolved with itself): checked at lags s and 2 s, on both axes."""
+    s = 4.0
+    f = T.smooth_field(np.random.default_rng(3), (512, 512), s)
+    assert abs(f.mean()) < 1e-9 and f.std() == pytest.approx(1.0, rel=1e-9)
+    for lag in (4, 8):
+        want = math.exp(-(lag**2) / (4 * s * s))
+        for got in (np.mean(f * np.roll(f, lag, axis=0)), np.mean(f * np.roll(f, lag, axis=1))):
+            assert got == pytest.approx(want, abs=0.05), (lag, got, want)
+    with pytest.raises(ValueError, match="scale_cells must be > 0"):
+        T.smooth_field(np.random.default_rng(3), (8, 8), 0.0)
+
+
+def test_albedo_field_multiplies_the_rest_and_is_drawn_last() -> None:
+    """The field multiplies the albedo drawn before it, which it leaves as it was: the log of
+    the ratio to the field-free albedo has the documented sd and a smooth map (neighbouring
+    cells nearly equal); a vanishing sigma returns that albedo itself."""
+    base = generate_layers("osprey", 1, **SMALL)
+    tiny = generate_layers("osprey", 1, **SMALL, albedo_field_sigma=1e-12)
+    assert np.allclose(tiny.albedo, base.albedo, rtol=1e-9, atol=0)
+    lay = generate_layers("osprey", 1, **SMALL, albedo_field_sigma=0.4,
+                          albedo_field_scale_m=0.5)  # fmt: skip
+    log_ratio = np.log(lay.albedo.astype(np.float64) / base.albedo)
+    assert log_ratio.std() == pytest.approx(0.4, rel=1e-3)
+    assert log_ratio.mean() == pytest.approx(-0.5 * 0.4**2, abs=1e-3)  # mean factor 1
+    step = np.abs(np.diff(log_ratio, axis=1)).mean()
+    assert step < 0.1 * 0.4  # 10 cells of correlation: far smoother than white noise
 
 
 def test_custom_preset_and_overrides() -> None:
@@ -351,6 +382,8 @@ def test_unknown_site_lists_valid_names() -> None:
         ({"albedo_fines": 0.0}, "albedo_fines must be > 0"),
         ({"albedo_bright_fraction": 1.5}, "albedo_bright_fraction"),
         ({"albedo_boulder_sigma": -0.1}, "albedo_boulder_sigma"),
+        ({"albedo_field_sigma": -0.2}, "albedo_field_sigma must be >= 0"),
+        ({"albedo_field_scale_m": 0.0}, "albedo_field_scale_m must be > 0"),
     ],
 )
 def test_bad_input_raises(kwargs: dict, match: str) -> None:

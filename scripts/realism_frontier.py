@@ -103,6 +103,15 @@ LADDER |= {
     "presets-stack": {"boulder_stack_fraction": 1.0},
     "sfd2.9-emb0.2-noponds-x2-stack": LADDER["sfd2.9-emb0.2-noponds-x2"]
     | {"boulder_stack_fraction": 1.0},
+    # a smooth albedo field of metre scale: patch-to-patch brightness spread, no label moved
+    **{
+        f"{name}field{sig}": ov | {"albedo_field_sigma": sig, "albedo_field_scale_m": 1.0}
+        for name, ov in (
+            ("albedo-", {}),
+            ("sfd2.9-emb0.2-noponds-x2-", LADDER["sfd2.9-emb0.2-noponds-x2"]),
+        )  # fmt: skip
+        for sig in (0.3, 0.6)
+    },
     # the densest boulders with the ponds kept: how much of the safe ground the ponds hold
     "sfd2.9-emb0.2-x2": {
         "boulder_sfd_index_small": 2.9,

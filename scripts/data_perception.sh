@@ -12,7 +12,8 @@
 # scenes (seed 1: 1000..1003). The validation frames are the candidate's (seed 1, 32 a site).
 #
 # LENGTH=L trains L times as long (60 * L / FACTOR epochs, the poly schedule stretched over
-# them; default 1), into OUT ..._x${FACTOR}_len${L} when L is not 1.
+# them; default 1), into OUT ..._x${FACTOR}_len${L} when L is not 1. HEAD=official trains the
+# paper's topology instead of the hires head (same regime otherwise), into OUT ..._official.
 #
 # Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
 # epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
@@ -27,8 +28,15 @@ FACTOR=${FACTOR:-4}
 DATA=${DATA:-runs/data_ocams_x$FACTOR}
 VAL=${VAL:-runs/data_ocams}
 LENGTH=${LENGTH:-1}
+HEAD=${HEAD:-hires}
 suffix=""
 [ "$LENGTH" != 1 ] && suffix="_len$LENGTH"
+head_env=""  # in the shipped provenance: the hires head's reads as it always did
+case "$HEAD" in
+    hires) ;;
+    official) suffix="${suffix}_official" head_env=" HEAD=official" ;;
+    *) echo "HEAD must be hires or official, got HEAD=$HEAD" >&2; exit 2 ;;
+esac
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}
 frames=$((240 * FACTOR))
@@ -44,7 +52,8 @@ for site in nightingale kingfisher osprey; do
     "$BIN" generate --site "$site" --frames "$frames" --seed 0 --out "$DATA/$site" \
         --look ocams --workers "$WORKERS"
 done
-VAL="$VAL" BIN="$BIN" bash scripts/train_nko.sh "$DATA" "$OUT" --lr 3e-3 --epochs "$epochs"
+VAL="$VAL" BIN="$BIN" bash scripts/train_nko.sh "$DATA" "$OUT" --lr 3e-3 --epochs "$epochs" \
+    --head "$HEAD"
 if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish
     exit 0
 fi
@@ -58,5 +67,5 @@ if [ -n "${SHIP:-}" ]; then  # a packaged candidate (not the default: it reads o
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
     BIN="$BIN" bash scripts/ship_ocams.sh "$OUT/best.pt" \
         "perception/weights/bicnet_ocams_x$FACTOR$suffix.pt" "$DATA" "$VAL" \
-        "FACTOR=$FACTOR LENGTH=$LENGTH bash scripts/data_perception.sh (commit $commit): the ocams candidate's regime (hires, lr 3e-3, dropout 0.1, batch 8) on $frames ocams frames a site of Nightingale, Kingfisher and Osprey for $epochs epochs, best.pt by validation AUROC on the held-out seed 1, never on Sandpiper; reads ocams-look frames only"
+        "FACTOR=$FACTOR LENGTH=$LENGTH${head_env} bash scripts/data_perception.sh (commit $commit): the ocams candidate's regime ($HEAD, lr 3e-3, dropout 0.1, batch 8) on $frames ocams frames a site of Nightingale, Kingfisher and Osprey for $epochs epochs, best.pt by validation AUROC on the held-out seed 1, never on Sandpiper; reads ocams-look frames only"
 fi

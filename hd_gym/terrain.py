@@ -653,15 +653,21 @@ def smooth_field(
     standardised. A scale far below a cell returns the (standardised) white noise."""
     if scale_cells <= 0:
         raise ValueError(f"scale_cells must be > 0, got {scale_cells}")
-    h, w = shape
-    spec = np.fft.rfft2(rng.standard_normal(shape))
-    ky = np.fft.fftfreq(h)[:, None]
-    kx = np.fft.rfftfreq(w)[None, :]
-    spec *= np.exp(-2.0 * (np.pi * scale_cells) ** 2 * (kx**2 + ky**2))
-    field = np.fft.irfft2(spec, s=shape)
-    field -= field.mean()
-    sd = float(field.std())
-    return field / sd if sd > 0 else field
+    return _gaussian_filtered(rng.standard_normal(shape), 1.0, 2.0 * scale_cells)
+
+
+def _gaussian_filtered(white: np.ndarray, res: float, ell: float) -> np.ndarray:
+    """``white`` through the periodic filter exp(-(pi k ell)^2 / 2) (k in cycles per metre
+    at ``res`` m a cell: a Gaussian kernel of sd ell / 2), mean removed, standardised."""
+    h, w = white.shape
+    spec = np.fft.rfft2(white)
+    ky = np.fft.fftfreq(h, d=res)[:, None]
+    kx = np.fft.rfftfreq(w, d=res)[None, :]
+    spec *= np.exp(-((np.hypot(kx, ky) * ell * math.pi) ** 2) / 2.0)
+    spec[0, 0] = 0.0
+    f = np.fft.irfft2(spec, s=white.shape)
+    sd = f.std()
+    return f / sd if sd > 0 else f
 
 
 def _fbm(
@@ -732,19 +738,10 @@ def _pond_mask(
     host: tuple[float, float, float],
 ) -> np.ndarray:
     """Soft (0..1) mask of fine-regolith ponds covering ``smooth_patch_fraction``."""
-    h, w = shape
     white = rng.standard_normal(shape)
     if p.smooth_patch_fraction <= 0:
         return np.zeros(shape)
-    spec = np.fft.rfft2(white)
-    ky = np.fft.fftfreq(h, d=res)[:, None]
-    kx = np.fft.rfftfreq(w, d=res)[None, :]
-    ell = p.smooth_patch_scale_m
-    spec *= np.exp(-((np.hypot(kx, ky) * ell * math.pi) ** 2) / 2.0)
-    spec[0, 0] = 0.0
-    f = np.fft.irfft2(spec, s=shape)
-    sd = f.std()
-    f = f / sd if sd > 0 else f
+    f = _gaussian_filtered(white, res, p.smooth_patch_scale_m)
     hx, hy, hd = host
     if hd > 0 and p.host_floor_pond > 0:
         rr = np.hypot(x - hx, y - hy) / (0.5 * hd)

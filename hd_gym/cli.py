@@ -265,7 +265,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       channels_last=args.channels_last, head=args.head,
                       select=args.select, condition=condition,
                       aux_depth=args.aux_depth, aux_target=args.aux_target,
-                      high_depth=args.high_depth)  # fmt: skip
+                      high_depth=args.high_depth, init=args.init,
+                      distill=args.distill, distill_weight=args.distill_weight)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -413,6 +414,27 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="N",
         help="N extra 3x3 convs on BICNet's 1/4-resolution high branch (0: the paper's)",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT",
+        help="start from this bennu-hd checkpoint's tensors wherever name and shape match "
+        "(e.g. the hires head's backbone for the paper's topology); the rest is seeded as usual",
+    )
+    p.add_argument(
+        "--distill",
+        default=None,
+        metavar="CKPT",
+        help="also learn this bennu-hd checkpoint's predictions (training only; "
+        "perception.distill)",
+    )
+    p.add_argument(
+        "--distill-weight",
+        type=float,
+        default=0.5,
+        metavar="W",
+        help="share of the main head's loss given to the teacher's predictions, in (0, 1]",
     )
     p.add_argument(
         "--condition",

@@ -46,16 +46,19 @@ from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss, che
 from perception.condition import check_condition, condition_values, conditioned
 from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
+from perception.distill import distill_loss, teacher_probabilities
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, SafetyCounts
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "InitReport",
     "TrainConfig",
     "augment_batch",
     "augment_with_targets",
     "checkpoint_meta",
     "dataset_looks",
+    "init_from",
     "load_checkpoint",
     "manifest_sha256",
     "train",
@@ -103,6 +106,13 @@ class TrainConfig:
     inference unchanged); 0 turns it off. ``aux_target``: which geometry (``"plane"`` or
     ``"relief"``; :data:`perception.depth_target.TARGETS`). ``high_depth``: extra 3x3 convs on
     BICNet's 1/4-resolution high branch (:class:`perception.bicnet.BICNet`; 0: the paper's).
+    ``init``: a bennu-hd checkpoint whose tensors start the run instead of the seeded
+    initialisation, wherever a tensor of the same name and shape exists (another head's
+    backbone, say); the rest keeps the seeded initialisation (:func:`init_from`). Its sha256
+    is recorded in every checkpoint of the run. ``distill``: a bennu-hd checkpoint whose
+    predictions the main head also learns (:mod:`perception.distill`; training only):
+    ``distill_weight`` of the main head's hard-label cross entropy is replaced by the cross
+    entropy against the teacher's P(safe); the auxiliary heads keep the labels.
     """
 
     train_dirs: tuple[str, ...]
@@ -133,6 +143,9 @@ class TrainConfig:
     aux_depth: float = 0.0
     aux_target: str = "plane"
     high_depth: int = 0
+    init: str | None = None
+    distill: str | None = None
+    distill_weight: float = 0.5
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -155,6 +168,12 @@ class TrainConfig:
         if not self.val_dirs:
             raise ValueError("val_dirs must name at least one dataset directory")
         object.__setattr__(self, "high_depth", check_high_depth(self.high_depth))
+        for name in ("init", "distill"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, str(getattr(self, name)))
+        w = self.distill_weight
+        if isinstance(w, bool) or not math.isfinite(w) or not 0.0 < w <= 1.0:
+            raise ValueError(f"distill_weight must be in (0, 1], got {w!r}")
         for name in ("epochs", "batch_size", "mc_samples", "threshold_images"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -540,6 +559,88 @@ def load_checkpoint(
     return model, meta
 
 
+@dataclass(frozen=True)
+class InitReport:
+    """What :func:`init_from` took from a checkpoint: tensor names copied (``loaded``), the
+    model's own left at their initialisation (``fresh``) and the checkpoint's with no place in
+    the model (``unused``); ``sha256`` of the file."""
+
+    path: str
+    sha256: str
+    loaded: tuple[str, ...]
+    fresh: tuple[str, ...]
+    unused: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python form, as stored in checkpoints."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def init_from(model: BICNet, path: str | os.PathLike[str]) -> InitReport:
+    """Copy into ``model`` every tensor of the bennu-hd checkpoint ``path`` whose name and
+    shape it has (weights and batch-norm statistics); the rest of ``model`` is left as it was.
+
+    ValueError when ``path`` is not a bennu-hd checkpoint, when a tensor of the same name has
+    another shape (another input or a wider layer: nothing is copied then), or when no tensor
+    matches at all.
+    """
+    p = Path(path)
+    src = _read_checkpoint(p)["model"]
+    own = model.state_dict()
+    shapes = [f"{k}: checkpoint {tuple(src[k].shape)} vs model {tuple(v.shape)}"
+              for k, v in own.items() if k in src and src[k].shape != v.shape]  # fmt: skip
+    if shapes:
+        raise ValueError(
+            f"cannot start from {p}: tensors of the same name differ in shape ("
+            + "; ".join(shapes[:3])
+            + (" ..." if len(shapes) > 3 else "")
+            + f") for BICNet{model_args(model)}; start from a checkpoint of the same input "
+            "channels and layer widths"
+        )
+    loaded = tuple(k for k in own if k in src)
+    if not loaded:
+        raise ValueError(f"cannot start from {p}: none of its tensors is a tensor of "
+                         f"BICNet{model_args(model)}")  # fmt: skip
+    with torch.no_grad():
+        for k in loaded:
+            own[k].copy_(src[k].to(own[k].dtype))
+    return InitReport(
+        path=str(p),
+        sha256=_sha256(p),
+        loaded=loaded,
+        fresh=tuple(k for k in own if k not in src),
+        unused=tuple(k for k in src if k not in own),
+    )
+
+
+def _teacher(
+    cfg: TrainConfig, model: BICNet, ckpt: dict[str, Any] | None, dev: torch.device
+) -> tuple[BICNet | None, dict[str, str] | None]:
+    """The distillation teacher of ``cfg`` (eval mode on ``dev``) and its record, or Nones.
+    On resume the teacher must be the file the run started with (its sha256)."""
+    if cfg.distill is None:
+        return None, None
+    p = Path(cfg.distill)
+    if not p.is_file():
+        raise ValueError(f"the distillation teacher {p} does not exist: pass a bennu-hd "
+                         "checkpoint (RUN/best.pt) as distill")  # fmt: skip
+    record = {"path": str(p), "sha256": _sha256(p)}
+    before = (ckpt or {}).get("distill")
+    if before is not None and before.get("sha256") != record["sha256"]:
+        raise ValueError(f"cannot resume: the distillation teacher {p} changed since the run "
+                         "started (sha256 differs); restore it or start a new run")  # fmt: skip
+    teacher, _ = load_checkpoint(p, device=dev)
+    if teacher.in_channels != model.in_channels:
+        raise ValueError(f"the distillation teacher {p} reads {teacher.in_channels} input "
+                         f"plane(s), the student {model.in_channels}: give both the same "
+                         "conditioning")  # fmt: skip
+    if cfg.channels_last:
+        teacher = teacher.to(memory_format=torch.channels_last)
+    for q in teacher.parameters():
+        q.requires_grad_(False)
+    return teacher.eval(), record
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -751,6 +852,11 @@ def train(
         _check_resume(cfg, ckpt, hashes, last_path)
     elif last_path.exists():
         raise ValueError(f"{out} already holds a run (last.pt): pass resume=True or a new dir")
+    for what, src in (("starting checkpoint (init)", cfg.init),
+                      ("distillation teacher (distill)", cfg.distill)):  # fmt: skip
+        if src is not None and ckpt is None and not Path(src).is_file():
+            raise ValueError(f"the {what} {src} does not exist: pass a bennu-hd checkpoint "
+                             "(RUN/best.pt)")  # fmt: skip
     dev = _device(cfg.device)
     out.mkdir(parents=True, exist_ok=True)
     cuda = [dev.index or 0] if dev.type == "cuda" else []
@@ -779,6 +885,10 @@ def _train(
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
                    condition=cfg.condition, aux_depth=cfg.aux_depth > 0,
                    high_depth=cfg.high_depth)  # fmt: skip
+    init = None
+    if cfg.init is not None and ckpt is None:
+        init = init_from(model, cfg.init).to_dict()
+    teacher, distill = _teacher(cfg, model, ckpt, dev)
     model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
@@ -797,6 +907,7 @@ def _train(
         best_epoch = int(ckpt["best_epoch"])
         best_score = float(ckpt["best_score"])
         history = [dict(r) for r in ckpt["history"]]
+        init = ckpt.get("init")
     writer = _summary_writer(out)
 
     def payload(epoch: int, threshold: float | None) -> dict[str, Any]:
@@ -817,6 +928,8 @@ def _train(
             "looks": dataset_looks(train_ds),
             "entropy_threshold": threshold,
             "torch_version": str(torch.__version__),
+            **({"init": init} if init is not None else {}),
+            **({"distill": distill} if distill is not None else {}),
         }
 
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
@@ -828,7 +941,7 @@ def _train(
             order = torch.randperm(n_train, generator=shuffle).tolist()
             aug = _generator(cfg.seed, epoch, _STREAM_AUGMENT)
             torch.manual_seed(_seed(cfg.seed, epoch, _STREAM_DROPOUT))
-            loss_sum, depth_sum, seen = 0.0, 0.0, 0
+            loss_sum, depth_sum, distill_sum, seen = 0.0, 0.0, 0.0, 0
             bar = tqdm(
                 _batches(data, order, batch, cfg.num_workers),
                 total=steps,
@@ -849,8 +962,17 @@ def _train(
                 if cfg.channels_last:
                     img = img.contiguous(memory_format=torch.channels_last)
                 outputs = model(img)
-                loss = cascade_loss(outputs[:3], lab, resolution=cfg.loss_resolution)
-                total = loss
+                if teacher is None:
+                    loss = cascade_loss(outputs[:3], lab, resolution=cfg.loss_resolution)
+                    total = loss
+                else:  # the logged loss stays the hard-label cascade loss
+                    res = cfg.loss_resolution
+                    main_ce = cascade_loss(outputs[:1], lab, weights=(1.0,), resolution=res)
+                    aux = cascade_loss(outputs[1:3], lab, weights=(0.4, 0.16), resolution=res)
+                    kd = distill_loss(outputs[0], teacher_probabilities(teacher, img), lab)
+                    loss = main_ce + aux
+                    total = loss + cfg.distill_weight * (kd - main_ce)
+                    distill_sum += float(kd.detach()) * img.shape[0]
                 if tgt is not None:
                     d_loss = depth_loss(outputs[3], tgt.to(dev, non_blocking=True))
                     total = loss + cfg.aux_depth * d_loss
@@ -867,6 +989,8 @@ def _train(
             row: dict[str, float] = {"epoch": epoch + 1, "train_loss": loss_sum / max(seen, 1)}
             if cfg.aux_depth > 0:
                 row["train_depth_loss"] = depth_sum / max(seen, 1)
+            if teacher is not None:
+                row["train_distill_loss"] = distill_sum / max(seen, 1)
             row.update(_validate(model, val_ds, batch, dev, cfg))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0

@@ -58,10 +58,8 @@ if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to 
     exit 0
 fi
 if [ -n "${SANDPIPER:-}" ]; then
-    "$BIN" generate --site sandpiper --frames 240 --seed 0 --out "$VAL/sandpiper" \
-        --look ocams --workers "$WORKERS"
-    "$BIN" evaluate --checkpoint "$OUT/best.pt" --data "$VAL/sandpiper" --out "$OUT/eval" \
-        --samples 8 --seed 0
+    BIN="$BIN" WORKERS="${WORKERS:-2}" bash scripts/sandpiper_ocams.sh "$OUT/best.pt" \
+        "$OUT/eval" "$VAL"
 fi
 if [ -n "${SHIP:-}" ]; then  # a packaged candidate (not the default: it reads ocams frames only)
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)

@@ -35,6 +35,18 @@ def _config(data: dict[str, Path], **kw: object) -> TrainConfig:
                        **{**FAST, **kw})  # fmt: skip
 
 
+def _straight_and_resumed(cfg: TrainConfig, tmp: Path) -> tuple[dict, dict]:
+    """The last checkpoints of a run straight through and of the same run stopped after one
+    epoch and resumed, after checking that their weights are equal bit for bit."""
+    train(cfg, tmp / "straight", progress=False)
+    train(cfg, tmp / "resumed", progress=False, stop_after=1)
+    train(cfg, tmp / "resumed", resume=True, progress=False)
+    a = torch.load(tmp / "straight" / "last.pt", weights_only=True)
+    b = torch.load(tmp / "resumed" / "last.pt", weights_only=True)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    return a, b
+
+
 @pytest.fixture(scope="module")
 def hires_run(data, tmp_path_factory) -> Path:
     """A finished run of the hires head: the source the tests start other runs from."""
@@ -107,13 +119,9 @@ def test_training_starts_from_init_and_resumes_exactly(
     assert meta["init"]["fresh"] == ["classifier.weight", "classifier.bias"]
     assert meta["config"]["init"] == str(hires_run)
     # two epochs straight against one, then a resume: the same weights, bit for bit
-    cfg = _config(data, head="official", dropout=0.2, init=str(hires_run), epochs=2)
-    train(cfg, tmp_path / "straight", progress=False)
-    train(cfg, tmp_path / "resumed", progress=False, stop_after=1)
-    train(cfg, tmp_path / "resumed", resume=True, progress=False)
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    a, b = _straight_and_resumed(
+        _config(data, head="official", dropout=0.2, init=str(hires_run), epochs=2), tmp_path
+    )
     assert a["init"] == b["init"]
     with pytest.raises(ValueError, match="init="):
         train(_config(data, head="official", dropout=0.2, epochs=2), tmp_path / "resumed",
@@ -166,12 +174,7 @@ def test_distilled_run_records_its_teacher_and_resumes_exactly(
 ) -> None:
     cfg = _config(data, head="official", dropout=0.2, distill=str(hires_run), epochs=2,
                   distill_weight=0.7)  # fmt: skip
-    train(cfg, tmp_path / "straight", progress=False)
-    train(cfg, tmp_path / "resumed", progress=False, stop_after=1)
-    train(cfg, tmp_path / "resumed", resume=True, progress=False)
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    a, b = _straight_and_resumed(cfg, tmp_path)
     sha = hashlib.sha256(hires_run.read_bytes()).hexdigest()
     assert a["distill"] == b["distill"] == {"path": str(hires_run), "sha256": sha}
     rows = a["history"]

@@ -40,6 +40,7 @@ from perception.condition import check_condition
 
 __all__ = [
     "BICNet",
+    "CASCADE_WEIGHTS",
     "MCDropout2d",
     "PrefixState",
     "cascade_loss",
@@ -58,6 +59,8 @@ HEADS = ("official", "hires")
 # identity, {id, left-right flip}, the four flips and half turn, all eight symmetries of a square.
 VIEWS = (1, 2, 4, 8)
 LOSS_RESOLUTIONS = ("nearest", "full", "soft")
+# Loss weights of the cascade outputs (1/4 main head, 1/8 and 1/16 auxiliary heads).
+CASCADE_WEIGHTS = (1.0, 0.4, 0.16)
 
 
 def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
@@ -474,7 +477,7 @@ def mc_dropout(model: BICNet) -> Iterator[BICNet]:
 def cascade_loss(
     outputs: Sequence[Tensor],
     labels: Tensor,
-    weights: Sequence[float] = (1.0, 0.4, 0.16),
+    weights: Sequence[float] = CASCADE_WEIGHTS,
     ignore_index: int = 255,
     resolution: str = "nearest",
 ) -> Tensor:

@@ -42,7 +42,14 @@ from tqdm import tqdm
 from hd_gym.dataset import MODES as HAZARD_MODES
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
-from perception.bicnet import HEADS, LOSS_RESOLUTIONS, BICNet, cascade_loss, check_high_depth
+from perception.bicnet import (
+    CASCADE_WEIGHTS,
+    HEADS,
+    LOSS_RESOLUTIONS,
+    BICNet,
+    cascade_loss,
+    check_high_depth,
+)
 from perception.condition import check_condition, condition_values, conditioned
 from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
@@ -967,15 +974,16 @@ def _train(
                     total = loss
                 else:  # the logged loss stays the hard-label cascade loss
                     res = cfg.loss_resolution
+                    w_main, *w_aux = CASCADE_WEIGHTS
                     main_ce = cascade_loss(outputs[:1], lab, weights=(1.0,), resolution=res)
-                    aux = cascade_loss(outputs[1:3], lab, weights=(0.4, 0.16), resolution=res)
+                    aux = cascade_loss(outputs[1:3], lab, weights=w_aux, resolution=res)
                     kd = distill_loss(outputs[0], teacher_probabilities(teacher, img), lab)
-                    loss = main_ce + aux
-                    total = loss + cfg.distill_weight * (kd - main_ce)
+                    loss = w_main * main_ce + aux
+                    total = loss + w_main * cfg.distill_weight * (kd - main_ce)
                     distill_sum += float(kd.detach()) * img.shape[0]
                 if tgt is not None:
                     d_loss = depth_loss(outputs[3], tgt.to(dev, non_blocking=True))
-                    total = loss + cfg.aux_depth * d_loss
+                    total = total + cfg.aux_depth * d_loss
                     depth_sum += float(d_loss.detach()) * img.shape[0]
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()

@@ -209,3 +209,16 @@ def test_distill_settings_are_checked(data, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"starting checkpoint \(init\) .* does not exist"):
         train(_config(data, init=str(tmp_path / "none.pt")), tmp_path / "r", progress=False)
     assert not (tmp_path / "r").exists()
+
+
+def test_distillation_adds_to_the_auxiliary_depth_loss(data, hires_run: Path, tmp_path: Path):
+    # with both on, the teacher's term must survive beside the depth term: the weights differ
+    # from those of the same run with the depth loss alone
+    both = _config(data, head="hires", dropout=0.2, aux_depth=1.0, distill=str(hires_run))
+    depth_only = _config(data, head="hires", dropout=0.2, aux_depth=1.0)
+    train(both, tmp_path / "both", progress=False)
+    train(depth_only, tmp_path / "depth", progress=False)
+    a = torch.load(tmp_path / "both" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "depth" / "last.pt", weights_only=True)
+    assert not torch.equal(a["model"]["hires_cls.weight"], b["model"]["hires_cls.weight"])
+    assert 0.0 < a["history"][0]["train_depth_loss"] and 0.0 < a["history"][0]["train_distill_loss"]

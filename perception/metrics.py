@@ -55,8 +55,10 @@ from numpy.typing import ArrayLike
 __all__ = [
     "IGNORE_LABEL",
     "SafetyCounts",
+    "ScoreHistogram",
     "auroc",
     "auroc_difference_interval",
+    "auroc_from_histograms",
     "error_detection_auroc",
     "expected_calibration_error",
     "grid_ceiling",
@@ -345,6 +347,35 @@ def auroc(score: ArrayLike, label: ArrayLike) -> float:
         return math.nan
     rank_sum = float(_average_ranks(s)[safe].sum())
     return (rank_sum - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg)
+
+
+def auroc_from_histograms(pos: np.ndarray, neg: np.ndarray) -> float:
+    """AUROC from score histograms of the positives and negatives (ties within a bin: 1/2)."""
+    n_pos, n_neg = float(pos.sum()), float(neg.sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    below = np.concatenate([[0.0], np.cumsum(neg)[:-1]])
+    return float((pos * (below + 0.5 * neg)).sum() / (n_pos * n_neg))
+
+
+class ScoreHistogram:
+    """P(safe) counted in ``bins`` equal bins over [0, 1], safe and unsafe pixels apart: the
+    pooled AUROC of any number of frames without keeping their pixels (label 255 ignored)."""
+
+    def __init__(self, bins: int = 2048) -> None:
+        self.bins = int(bins)
+        self.pos = np.zeros(self.bins)
+        self.neg = np.zeros(self.bins)
+
+    def add(self, p_safe: np.ndarray, label: np.ndarray) -> None:
+        """Count the pixels of one frame (or batch): ``p_safe`` and ``label`` of one shape."""
+        idx = np.minimum((p_safe * self.bins).astype(np.int64), self.bins - 1)
+        self.pos += np.bincount(idx[label == SAFE_LABEL], minlength=self.bins)
+        self.neg += np.bincount(idx[label == UNSAFE_LABEL], minlength=self.bins)
+
+    def auroc(self) -> float:
+        """The AUROC of the counts so far (ties within a bin count 1/2; NaN without both)."""
+        return auroc_from_histograms(self.pos, self.neg)
 
 
 def auroc_difference_interval(

@@ -55,7 +55,7 @@ from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
 from perception.distill import distill_loss, teacher_probabilities
 from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, SafetyCounts
+from perception.metrics import IGNORE_LABEL, SafetyCounts, ScoreHistogram
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -627,10 +627,7 @@ def _teacher(
     On resume the teacher must be the file the run started with (its sha256)."""
     if cfg.distill is None:
         return None, None
-    p = Path(cfg.distill)
-    if not p.is_file():
-        raise ValueError(f"the distillation teacher {p} does not exist: pass a bennu-hd "
-                         "checkpoint (RUN/best.pt) as distill")  # fmt: skip
+    p = Path(cfg.distill)  # train() has checked that it exists
     record = {"path": str(p), "sha256": _sha256(p)}
     before = (ckpt or {}).get("distill")
     if before is not None and before.get("sha256") != record["sha256"]:
@@ -694,8 +691,7 @@ def _validate(
     model.eval()
     counts = SafetyCounts()
     loss_sum, n_pix = 0.0, 0
-    bins = 2048
-    hist_pos, hist_neg = np.zeros(bins), np.zeros(bins)
+    hist = ScoreHistogram(2048)
     for ds in val_ds:
         loader = DataLoader(_torch_data(ds, cfg), batch_size=batch, num_workers=cfg.num_workers)
         for parts in loader:
@@ -711,10 +707,7 @@ def _validate(
             pred = (logits.argmax(1) == 1).cpu().numpy()
             lab_np = lab.cpu().numpy().astype(np.uint8)
             counts = counts + SafetyCounts.from_arrays(pred, lab_np)
-            p_safe = torch.softmax(logits.float(), 1)[:, 1].cpu().numpy()
-            idx = np.minimum((p_safe * bins).astype(np.int64), bins - 1)
-            hist_pos += np.bincount(idx[lab_np == 1], minlength=bins)
-            hist_neg += np.bincount(idx[lab_np == 0], minlength=bins)
+            hist.add(torch.softmax(logits.float(), 1)[:, 1].cpu().numpy(), lab_np)
     m = counts.metrics()
     return {
         "val_loss": loss_sum / n_pix if n_pix else math.nan,
@@ -722,7 +715,7 @@ def _validate(
         "val_precision": float(m["precision"]),
         "val_sensitivity": float(m["sensitivity"]),
         "val_accuracy": float(m["accuracy"]),
-        "val_auroc": _auroc_from_histograms(hist_pos, hist_neg),
+        "val_auroc": hist.auroc(),
     }
 
 
@@ -760,15 +753,6 @@ def _score(row: dict[str, float], select: str) -> float:
     """The validation score that picks best.pt (higher is better; -inf when undefined)."""
     value = -row["val_loss"] if select == "loss" else row[f"val_{select}"]
     return value if math.isfinite(value) else -math.inf
-
-
-def _auroc_from_histograms(pos: np.ndarray, neg: np.ndarray) -> float:
-    """AUROC from score histograms of the positives and negatives (ties within a bin: 1/2)."""
-    n_pos, n_neg = float(pos.sum()), float(neg.sum())
-    if n_pos == 0 or n_neg == 0:
-        return math.nan
-    below = np.concatenate([[0.0], np.cumsum(neg)[:-1]])
-    return float((pos * (below + 0.5 * neg)).sum() / (n_pos * n_neg))
 
 
 def _fmt(v: float | int) -> str:
@@ -859,9 +843,10 @@ def train(
         _check_resume(cfg, ckpt, hashes, last_path)
     elif last_path.exists():
         raise ValueError(f"{out} already holds a run (last.pt): pass resume=True or a new dir")
-    for what, src in (("starting checkpoint (init)", cfg.init),
-                      ("distillation teacher (distill)", cfg.distill)):  # fmt: skip
-        if src is not None and ckpt is None and not Path(src).is_file():
+    sources = (("starting checkpoint (init)", cfg.init, ckpt is None),  # a start only
+               ("distillation teacher (distill)", cfg.distill, True))  # fmt: skip
+    for what, src, needed in sources:
+        if src is not None and needed and not Path(src).is_file():
             raise ValueError(f"the {what} {src} does not exist: pass a bennu-hd checkpoint "
                              "(RUN/best.pt)")  # fmt: skip
     dev = _device(cfg.device)

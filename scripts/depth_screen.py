@@ -34,6 +34,7 @@ import perception.train as T
 from hd_gym.dataset import Dataset
 from perception.bicnet import BICNet
 from perception.depth_target import depth_target
+from perception.metrics import auroc_from_histograms
 
 
 def depth_plane(depth: np.ndarray, gsd_m: float) -> np.ndarray:
@@ -112,8 +113,7 @@ def histograms(model: BICNet, ds: Dataset, with_depth: bool,
 def aurocs(hists: dict[str, np.ndarray]) -> dict[str, tuple[float, int]]:
     """Pooled AUROC and pixel count of each histogram pair."""
     return {
-        key: (T._auroc_from_histograms(h[0], h[1]), int(h.sum()))
-        for key, h in sorted(hists.items())
+        key: (auroc_from_histograms(h[0], h[1]), int(h.sum())) for key, h in sorted(hists.items())
     }
 
 

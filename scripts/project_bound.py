@@ -29,10 +29,8 @@ from tqdm import tqdm
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.bicnet import _resize
-from perception.metrics import IGNORE_LABEL
-from perception.train import _auroc_from_histograms, load_checkpoint
-
-BINS = 2048
+from perception.metrics import ScoreHistogram
+from perception.train import load_checkpoint
 
 
 def upsample_grid(z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -61,35 +59,24 @@ def project_to_grid(d: torch.Tensor, iterations: int = 60) -> torch.Tensor:
     return upsample_grid(z.detach(), (h, w))
 
 
-def _add(hist: list[np.ndarray], p: np.ndarray, lab: np.ndarray) -> None:
-    idx = np.minimum((p * BINS).astype(np.int64), BINS - 1)
-    hist[0] += np.bincount(idx[lab == 1], minlength=BINS)
-    hist[1] += np.bincount(idx[lab == 0], minlength=BINS)
-
-
 def project_bound(data: list[str], checkpoints: list[str]) -> dict[str, dict[str, float]]:
     """{checkpoint: {"auroc": own, "projected_auroc": of its 1/8 projection}} over ``data``."""
     models = [load_checkpoint(c)[0].eval() for c in checkpoints]
-    hists = {c: ([np.zeros(BINS), np.zeros(BINS)], [np.zeros(BINS), np.zeros(BINS)])
-             for c in checkpoints}  # fmt: skip
-    frames = [(d, k) for d in data for k in range(len(Dataset(d)))]
-    sets = {d: Dataset(d) for d in data}
-    for d, k in tqdm(frames, desc="frames", unit="frame"):
-        ds = sets[d]
+    hists = {c: (ScoreHistogram(), ScoreHistogram()) for c in checkpoints}
+    sets = [Dataset(d) for d in data]
+    frames = [(ds, k) for ds in sets for k in range(len(ds))]
+    for ds, k in tqdm(frames, desc="frames", unit="frame"):
         img, lab = ds.image_and_label(k, ds.mode)
         x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None]
-        keep = lab != IGNORE_LABEL
         for c, m in zip(checkpoints, models, strict=True):
             with torch.no_grad():
                 logits = m(x)
             diff = logits[:, 1:2] - logits[:, 0:1]
             own, proj = hists[c]
-            _add(own, torch.sigmoid(diff)[0, 0].numpy()[keep], lab[keep])
-            _add(proj, torch.sigmoid(project_to_grid(diff))[0, 0].numpy()[keep], lab[keep])
-    return {
-        c: {"auroc": _auroc_from_histograms(*own), "projected_auroc": _auroc_from_histograms(*pr)}
-        for c, (own, pr) in hists.items()
-    }
+            own.add(torch.sigmoid(diff)[0, 0].numpy(), lab)
+            proj.add(torch.sigmoid(project_to_grid(diff))[0, 0].numpy(), lab)
+    return {c: {"auroc": own.auroc(), "projected_auroc": proj.auroc()}
+            for c, (own, proj) in hists.items()}  # fmt: skip
 
 
 def main() -> int:

@@ -155,7 +155,7 @@ def test_hires_head_resolves_what_the_official_grid_cannot() -> None:
 
 
 def test_validation_auroc_from_histograms_matches_pairwise_counts() -> None:
-    from perception.train import _auroc_from_histograms
+    from perception.metrics import auroc_from_histograms
 
     rng = np.random.default_rng(0)
     pos_scores = rng.integers(0, 12, 40)
@@ -163,10 +163,10 @@ def test_validation_auroc_from_histograms_matches_pairwise_counts() -> None:
     pairs = (pos_scores[:, None] > neg_scores[None]).sum()
     ties = (pos_scores[:, None] == neg_scores[None]).sum()
     want = (pairs + 0.5 * ties) / (40 * 30)
-    got = _auroc_from_histograms(np.bincount(pos_scores, minlength=12).astype(float),
+    got = auroc_from_histograms(np.bincount(pos_scores, minlength=12).astype(float),
                                  np.bincount(neg_scores, minlength=12).astype(float))  # fmt: skip
     assert got == pytest.approx(want, rel=1e-12)
-    assert math.isnan(_auroc_from_histograms(np.zeros(4), np.ones(4)))
+    assert math.isnan(auroc_from_histograms(np.zeros(4), np.ones(4)))
 
 
 def test_selection_score_by_metric() -> None:

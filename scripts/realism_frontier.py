@@ -125,7 +125,15 @@ SENSOR_GRID = {
     "bias_dn": [0.5],
     "exposure_percentile": [95.0, 96.0, 97.0, 98.0, 99.0],
 }
+# the same grid reaching further at its dark end (a chosen sensor on the standard grid's
+# edge, gamma 0.45 or the 95th percentile, may have a better one beyond it)
+WIDE_SENSOR_GRID = SENSOR_GRID | {
+    "gamma": [0.35, *SENSOR_GRID["gamma"]],
+    "exposure_percentile": [90.0, 92.5, *SENSOR_GRID["exposure_percentile"]],
+}
+SENSOR_GRIDS = {"standard": SENSOR_GRID, "wide": WIDE_SENSOR_GRID}
 SPLITS = range(5)
+DEFAULT_EXTENT_M, DEFAULT_RESOLUTION_M = 51.2, 0.05  # bennu-hd generate's DEM
 
 
 def apply_overrides(preset: terrain.SitePreset, ov: dict[str, float]) -> terrain.SitePreset:
@@ -157,23 +165,28 @@ def safe_fraction(ds: Dataset) -> float:
 
 
 def _render(ov: dict[str, float], sites: list[str], frames: int, seed: int,
-            sun: tuple[float, float], tmp: Path):  # fmt: skip
-    """Kept (I/F, lit) of every frame and each site's pooled safe fraction."""
+            sun: tuple[float, float], tmp: Path, extent_m: float = DEFAULT_EXTENT_M,
+            resolution_m: float = DEFAULT_RESOLUTION_M):  # fmt: skip
+    """Kept (I/F, lit) of every frame, each site's pooled safe fraction and the GSD range."""
     r = fit_look._Capture(MicroRelief(**OCAMS_MICRO))
     dataset._RENDERERS["pyrender", "ocams"] = r
-    ids, safe = [], {}
+    ids, safe, gsd = [], {}, []
     try:
         with overridden_sites(sites, ov):
             for s in sites:
                 n0 = len(r.kept)
                 d = dataset.generate_dataset(tmp / s, site=s, frames=frames, seed=seed, size=512,
                                              look="ocams", sun_incidence_deg=sun,
-                                             frames_per_scene=1, progress=False)  # fmt: skip
+                                             frames_per_scene=1, progress=False,
+                                             extent_m=extent_m,
+                                             resolution_m=resolution_m)  # fmt: skip
                 ids += [f"{s}:{k}" for k in range(len(r.kept) - n0)]
-                safe[s] = safe_fraction(Dataset(d))
+                ds = Dataset(d)
+                safe[s] = safe_fraction(ds)
+                gsd += [float(ds.metadata(k)["gsd_m"]) for k in range(len(ds))]
     finally:
         dataset._RENDERERS.pop(("pyrender", "ocams"), None)
-    return dict(zip(ids, r.kept, strict=True)), safe
+    return dict(zip(ids, r.kept, strict=True)), safe, gsd
 
 
 def _expose(kept: dict, phot: ph.Photometry) -> dict[str, np.ndarray]:
@@ -185,12 +198,14 @@ def measure_geometry(name: str, ov: dict[str, float], args: argparse.Namespace,
                      real: dict, ta, med_a, med_b, sd) -> dict:  # fmt: skip
     """Render one geometry, choose its sensor on real A, report the classifier."""
     t0 = time.time()
-    base = {k: v for k, v in OCAMS_PHOTOMETRY.items() if k not in SENSOR_GRID}
+    grid = SENSOR_GRIDS[args.sensor_grid]
+    base = {k: v for k, v in OCAMS_PHOTOMETRY.items() if k not in grid}
     with tempfile.TemporaryDirectory() as tmp:
-        kept, safe = _render(ov, args.sites, args.frames, args.seed, tuple(args.sun), Path(tmp))
+        kept, safe, gsd = _render(ov, args.sites, args.frames, args.seed, tuple(args.sun),
+                                  Path(tmp), args.extent, args.resolution)  # fmt: skip
     rows = []
-    for vals in itertools.product(*SENSOR_GRID.values()):
-        sensor = dict(zip(SENSOR_GRID, vals, strict=True))
+    for vals in itertools.product(*grid.values()):
+        sensor = dict(zip(grid, vals, strict=True))
         tr = realism.patch_table(_expose(kept, ph.Photometry(**base, **sensor)), real=False)
         med = np.median(tr.features, axis=0)
         rows.append({"sensor": sensor, "clf_A": fit_look._clf_a(ta, tr),
@@ -207,7 +222,9 @@ def measure_geometry(name: str, ov: dict[str, float], args: argparse.Namespace,
     per = [float(np.mean(list(s.values()))) for s in splits]
     return {
         "name": name, "overrides": ov, "sites": args.sites, "frames_per_site": args.frames,
-        "seed": args.seed, "sun_incidence_deg": list(args.sun), "sensor_grid": SENSOR_GRID,
+        "seed": args.seed, "sun_incidence_deg": list(args.sun), "sensor_grid": grid,
+        "extent_m": args.extent, "resolution_m": args.resolution,
+        "gsd_m": {"min": min(gsd), "median": float(np.median(gsd)), "max": max(gsd)},
         "best": best,
         "classifier_mean": float(np.mean(per)), "classifier_range": [min(per), max(per)],
         "classifier_splits": splits, "safe_fraction": safe, "gaps": gaps,
@@ -218,7 +235,8 @@ def measure_geometry(name: str, ov: dict[str, float], args: argparse.Namespace,
 def _spec(name: str, args: argparse.Namespace) -> dict:
     return {"overrides": LADDER[name], "sites": args.sites, "frames_per_site": args.frames,
             "seed": args.seed, "sun_incidence_deg": list(args.sun),
-            "sensor_grid": SENSOR_GRID}  # fmt: skip
+            "sensor_grid": SENSOR_GRIDS[args.sensor_grid], "extent_m": args.extent,
+            "resolution_m": args.resolution}  # fmt: skip
 
 
 def main() -> None:
@@ -240,6 +258,26 @@ def main() -> None:
         help="sun incidence band of the renders, degrees (default 20 80, as "
         "the ocams datasets; the report lists every band measured in OUT)",
     )
+    ap.add_argument(
+        "--sensor-grid",
+        choices=list(SENSOR_GRIDS),
+        default="standard",
+        help="the sensor settings the fit on real A chooses from (wide: gamma from 0.35, "
+        "exposure from the 90th percentile); results of another grid are not reused",
+    )
+    ap.add_argument(
+        "--extent",
+        type=float,
+        default=DEFAULT_EXTENT_M,
+        help=f"DEM side in metres (default {DEFAULT_EXTENT_M:g}); with --resolution it sets "
+        "the pixel scale: the GSD range scales with the extent",
+    )
+    ap.add_argument(
+        "--resolution",
+        type=float,
+        default=DEFAULT_RESOLUTION_M,
+        help=f"metres per DEM cell (default {DEFAULT_RESOLUTION_M:g})",
+    )
     args = ap.parse_args()
     args.only = list(dict.fromkeys(n for o in args.only
                                    for n in (GEOMETRY if o == "geometry" else [o])))  # fmt: skip
@@ -250,7 +288,7 @@ def main() -> None:
     real, _, ta, med_a, med_b, sd = fit_look.real_reference()
 
     for name in tqdm(args.only, desc="geometries", unit="geometry"):
-        path = out / "geometries" / _file(name, args.sun)
+        path = out / "geometries" / _file(name, args.sun, args.extent, args.resolution)
         if path.exists() and _matches(json.loads(path.read_text()), _spec(name, args)):
             continue
         res = measure_geometry(name, LADDER[name], args, real, ta, med_a, med_b, sd)
@@ -260,12 +298,23 @@ def main() -> None:
     report(out, args)
 
 
-def _file(name: str, sun: list[float]) -> str:
-    return f"{name}@{sun[0]:g}-{sun[1]:g}.json"
+def _file(name: str, sun: list[float], extent_m: float = DEFAULT_EXTENT_M,
+          resolution_m: float = DEFAULT_RESOLUTION_M) -> str:  # fmt: skip
+    scale = ("" if (extent_m, resolution_m) == (DEFAULT_EXTENT_M, DEFAULT_RESOLUTION_M)
+             else f"@{extent_m:g}m-{resolution_m:g}m")  # fmt: skip
+    return f"{name}@{sun[0]:g}-{sun[1]:g}{scale}.json"
+
+
+# results written before the DEM's scale was an option were all at the default scale
+_SPEC_DEFAULTS = {"extent_m": DEFAULT_EXTENT_M, "resolution_m": DEFAULT_RESOLUTION_M}
+
+
+# the report lists the rows of every sun band and DEM scale measured in OUT
+_ANY_OF = ("sun_incidence_deg", "extent_m", "resolution_m")
 
 
 def _matches(old: dict, spec: dict) -> bool:
-    return {k: old.get(k) for k in spec} == json.loads(json.dumps(spec))
+    return {k: old.get(k, _SPEC_DEFAULTS.get(k)) for k in spec} == json.loads(json.dumps(spec))
 
 
 def report(out: Path, args: argparse.Namespace) -> None:
@@ -273,18 +322,26 @@ def report(out: Path, args: argparse.Namespace) -> None:
     results = []
     for f in sorted((out / "geometries").glob("*.json")):
         r = json.loads(f.read_text())
+        for k, v in _SPEC_DEFAULTS.items():
+            r.setdefault(k, v)
         if r["name"] in LADDER and _matches(
-            r, {**_spec(r["name"], args), "sun_incidence_deg": r["sun_incidence_deg"]}
+            r, {**_spec(r["name"], args), **{k: r[k] for k in _ANY_OF}}
         ):
             results.append(r)
-    results.sort(key=lambda r: (r["sun_incidence_deg"], list(LADDER).index(r["name"])))
-    summary = {"geometries": [{k: r[k] for k in ("name", "overrides", "sun_incidence_deg", "best",
-                                                   "classifier_mean", "classifier_range",
-                                                   "safe_fraction")}
+    results.sort(key=lambda r: (-r["extent_m"], r["sun_incidence_deg"],
+                                list(LADDER).index(r["name"])))  # fmt: skip
+    summary = {"geometries": [{k: r.get(k) for k in ("name", "overrides", "sun_incidence_deg",
+                                                       "extent_m", "resolution_m", "gsd_m",
+                                                       "best", "classifier_mean",
+                                                       "classifier_range", "safe_fraction")}
                               for r in results]}  # fmt: skip
     write_atomic(out / "realism_frontier.json", json.dumps(summary, indent=1).encode())
     write_atomic(out / "realism_frontier.md", _markdown(results, args).encode())
     _figure(results, out / "realism_frontier.png")
+
+
+def _band(r: dict) -> tuple[tuple[float, ...], float]:
+    return tuple(r["sun_incidence_deg"]), r["resolution_m"]
 
 
 def _figure(results: list[dict], path: Path) -> None:
@@ -292,10 +349,11 @@ def _figure(results: list[dict], path: Path) -> None:
     from perception.calibration import _plot
 
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for band in sorted({tuple(r["sun_incidence_deg"]) for r in results}):
-        rs = [r for r in results
-              if tuple(r["sun_incidence_deg"]) == band and r["name"] in GEOMETRY]  # fmt: skip
-        curves[f"sun {band[0]:g}-{band[1]:g} deg"] = (
+    for key in sorted({_band(r) for r in results}):
+        rs = [r for r in results if _band(r) == key and r["name"] in GEOMETRY]
+        (lo, hi), cell = key
+        scale = "" if cell == DEFAULT_RESOLUTION_M else f", {100 * cell:g} cm DEM cells"
+        curves[f"sun {lo:g}-{hi:g} deg{scale}"] = (
             np.array([np.mean(list(r["safe_fraction"].values())) for r in rs]),
             np.array([r["classifier_mean"] for r in rs]))  # fmt: skip
     curves["target 0.65"] = (np.array([0.0, 1.0]), np.array([0.65, 0.65]))
@@ -318,9 +376,12 @@ def _markdown(results: list[dict], args: argparse.Namespace) -> str:
         "fraction: ALHAT (slope & roughness, 35 cm lander) over the labelled pixels of the "
         "rendered frames.",
         "",
-        f"| geometry (overrides of every site's preset) | sun (deg) | sensor: gamma / exposure "
-        f"pct | clf_A | classifier mean (range) | safe fraction {sites} |",
-        "|---|---|---|---:|---:|---:|",
+        "DEM: side / cell in metres (the GSD range scales with the side); GSD: the rendered "
+        "frames' median and range, m/px (blank for rows measured before it was recorded).",
+        "",
+        f"| geometry (overrides of every site's preset) | sun (deg) | DEM | GSD | sensor: gamma / "
+        f"exposure pct | clf_A | classifier mean (range) | safe fraction {sites} |",
+        "|---|---|---|---|---|---:|---:|---:|",
     ]
     for r in results:
         s = r["best"]["sensor"]
@@ -328,7 +389,10 @@ def _markdown(results: list[dict], args: argparse.Namespace) -> str:
         lo, hi = r["classifier_range"]
         band = "-".join(f"{x:g}" for x in r["sun_incidence_deg"])
         safe = " / ".join(f"{r['safe_fraction'][x]:.2f}" for x in args.sites)
-        lines.append(f"| {r['name']}: {ov} | {band} | {s['gamma']} / "
+        g = r.get("gsd_m")
+        gsd = f"{g['median']:.3f} ({g['min']:.3f}-{g['max']:.3f})" if g else ""
+        dem = f"{r['extent_m']:g} / {r['resolution_m']:g}"
+        lines.append(f"| {r['name']}: {ov} | {band} | {dem} | {gsd} | {s['gamma']} / "
                      f"{s['exposure_percentile']:g} | {r['best']['clf_A']:.3f} | "
                      f"{r['classifier_mean']:.3f} ({lo:.3f}-{hi:.3f}) | {safe} |")  # fmt: skip
     lines += ["", "Largest feature gaps (real sd outside the real range) and the feature "
@@ -339,8 +403,9 @@ def _markdown(results: list[dict], args: argparse.Namespace) -> str:
         grp = ", ".join(f"{k} {v['alone']:.2f} / {v['without']:.2f}"
                         for k, v in r["feature_groups"].items())  # fmt: skip
         band = "-".join(f"{x:g}" for x in r["sun_incidence_deg"])
+        cell = "" if r["resolution_m"] == DEFAULT_RESOLUTION_M else f", {r['resolution_m']:g} m"
         lines.append(
-            f"* {r['name']} @ {band}: {gl or 'every feature inside the real range'}; {grp}"
+            f"* {r['name']} @ {band}{cell}: {gl or 'every feature inside the real range'}; {grp}"
         )
     total = sum(r["seconds"] for r in results)
     lines += ["", f"{len(results)} rows, {total:.0f} s of measurement.", ""]

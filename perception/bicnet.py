@@ -45,6 +45,7 @@ __all__ = [
     "PrefixState",
     "cascade_loss",
     "check_high_depth",
+    "check_shifts",
     "check_views",
     "fold_batchnorm",
     "mc_dropout",
@@ -58,6 +59,7 @@ HEADS = ("official", "hires")
 # Sizes of the dihedral test-time ensembles :func:`perception.mc.mc_predict` can pool: the
 # identity, {id, left-right flip}, the four flips and half turn, all eight symmetries of a square.
 VIEWS = (1, 2, 4, 8)
+SHIFTS = (1, 2, 4)
 LOSS_RESOLUTIONS = ("nearest", "full", "soft")
 # Loss weights of the cascade outputs (1/4 main head, 1/8 and 1/16 auxiliary heads).
 CASCADE_WEIGHTS = (1.0, 0.4, 0.16)
@@ -81,6 +83,13 @@ def check_views(value: object) -> int:
     """``value`` as a dihedral ensemble size; ValueError unless one of :data:`VIEWS`."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value not in VIEWS:
         raise ValueError(f"views must be one of {', '.join(map(str, VIEWS))}, got {value!r}")
+    return int(value)
+
+
+def check_shifts(value: object) -> int:
+    """``value`` as a number of sub-grid phases (1, 2 or 4), or ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value not in SHIFTS:
+        raise ValueError(f"shifts must be one of {', '.join(map(str, SHIFTS))}, got {value!r}")
     return int(value)
 
 
@@ -251,6 +260,7 @@ class BICNet(nn.Module):
         aux_depth: bool = False,
         high_depth: int = 0,
         views: int = 1,
+        shifts: int = 1,
     ) -> None:
         """Build the network with ``dropout`` probability at each of the 7 Dropout2d sites.
 
@@ -272,6 +282,9 @@ class BICNet(nn.Module):
         :func:`perception.mc.mc_predict` spreads its MC passes over by default (1: every pass
         sees the image as it is, the paper's inference). An inference setting, not weights:
         it changes no parameter, and the checkpoint records it so that every user predicts alike.
+        ``shifts``: beyond the paper, likewise an inference setting: the number of phases of the
+        logit grid (1, 2 or 4) the MC passes are spread over, each pass seeing the image shifted
+        by half a grid cell (:attr:`grid_stride` / 2 pixels) in none, both or one of the axes.
         """
         super().__init__()
         if num_classes < 1 or in_channels < 1:
@@ -290,6 +303,7 @@ class BICNet(nn.Module):
         self.condition = condition
         self.aux_depth = bool(aux_depth)
         self.views = check_views(views)
+        self.shifts = check_shifts(shifts)
         self._mc = False
 
         # medium branch (1/2 input): stem + pool -> 1/8, res2, res3_1 -> 1/16
@@ -341,6 +355,12 @@ class BICNet(nn.Module):
             self.drop_high3,
             self.drop_final,
         )
+
+    @property
+    def grid_stride(self) -> int:
+        """Pixels between the points of the grid the logits are read off before their bilinear
+        upsampling: 8 for the paper's head, 4 for the hires head."""
+        return 8 if self.head == "official" else 4
 
     # ----------------------------------------------------------------------------- checks
     def check_input(self, x: Tensor) -> None:

@@ -33,6 +33,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from perception.evaluate import evaluate, write_report
 
     model, meta = _load(args.checkpoint)
+    for key in ("views", "shifts"):  # inference settings: no weight changes
+        if getattr(args, key, None) is not None:
+            setattr(model, key, getattr(args, key))
     ds = Dataset(args.data)
     check_look(meta, ds.manifest.get("look", "legacy"), f"the dataset {args.data}",
                origin=f"checkpoint {args.checkpoint}")  # fmt: skip
@@ -136,9 +139,10 @@ def cmd_views(args: argparse.Namespace) -> int:
     """Write a checkpoint that predicts with a dihedral test-time ensemble."""
     from perception.default import with_views
 
-    out = with_views(args.checkpoint, args.out, args.views, train_dirs=args.train,
-                     val_dirs=args.val)  # fmt: skip
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, views {args.views})")
+    out = with_views(args.checkpoint, args.out, args.views, shifts=args.shifts,
+                     train_dirs=args.train, val_dirs=args.val)  # fmt: skip
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, views {args.views}, "
+          f"shifts {args.shifts})")  # fmt: skip
     return 0
 
 
@@ -180,6 +184,13 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threshold", type=float, default=None,
                    help="entropy threshold (default: the checkpoint's)")  # fmt: skip
+    p.add_argument("--views", type=int, default=None, choices=(1, 2, 4, 8),
+                   help="dihedral views of the MC passes (default: the checkpoint's); the "
+                   "entropy threshold stays the checkpoint's (`bennu-hd views` recomputes it)",
+                   )  # fmt: skip
+    p.add_argument("--shifts", type=int, default=None, choices=(1, 2, 4),
+                   help="logit-grid phases of the MC passes (default: the checkpoint's); as "
+                   "--views, the threshold stays the checkpoint's")  # fmt: skip
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("experiments", help="the paper's experiments 1 and 2 (trains if needed)")
@@ -217,11 +228,16 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", default=None, help="default: perception/weights/bicnet_default.pt")
     p.set_defaults(func=cmd_ship)
 
-    p = sub.add_parser("views", help="a checkpoint that pools its MC passes over image symmetries")
+    p = sub.add_parser(
+        "views", help="a checkpoint that pools its MC passes over image symmetries and grid phases"
+    )
     p.add_argument("checkpoint", help="a finished or shipped checkpoint (.pt)")
     p.add_argument("--views", type=int, required=True, choices=(1, 2, 4, 8),
                    help="dihedral views the MC passes are spread over (1: the paper's)",
                    )  # fmt: skip
+    p.add_argument("--shifts", type=int, default=1, choices=(1, 2, 4),
+                   help="phases of the logit grid (half-cell shifts) the passes are also spread "
+                   "over (1: none, the paper's)")  # fmt: skip
     p.add_argument("--out", required=True, help="the new checkpoint (.pt)")
     p.add_argument("--train", nargs="+", default=None, metavar="DIR",
                    help="the run's training datasets (default: the recorded ones), for the "

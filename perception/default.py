@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from hd_gym.files import write_atomic
-from perception.bicnet import BICNet, check_views
+from perception.bicnet import BICNet, check_shifts, check_views
 from perception.train import (
     _sha256,
     dataset_looks,
@@ -125,10 +125,12 @@ def with_views(
     dst: str | os.PathLike[str],
     views: int,
     *,
+    shifts: int = 1,
     train_dirs: Any = None,
     val_dirs: Any = None,
 ) -> Path:
-    """Write ``src`` as a checkpoint that predicts with a ``views``-symmetry dihedral ensemble.
+    """Write ``src`` as a checkpoint that predicts with a ``views``-symmetry dihedral ensemble
+    over ``shifts`` phases of the logit grid (:func:`perception.mc.mc_predict`).
 
     The weights are unchanged. What depends on how the model predicts is recomputed with the
     new inference as training computes it: the entropy threshold (mean MC predictive entropy
@@ -137,13 +139,13 @@ def with_views(
     recorded ones and must match the manifests it recorded. ``provenance`` gains a line;
     ``looks`` is filled from the training datasets where the checkpoint lacks it.
     """
-    views = check_views(views)
+    views, shifts = check_views(views), check_shifts(shifts)
     model, meta = load_checkpoint(src)
     raw = torch.load(src, map_location="cpu", weights_only=True)
     cfg = meta.get("config") or {}
     train = _recorded_datasets(meta, train_dirs, "train_dirs", src)
     val = _recorded_datasets(meta, val_dirs, "val_dirs", src)
-    model.views = views
+    model.views, model.shifts = views, shifts
     seed, samples = int(cfg.get("seed", 0)), int(cfg.get("mc_samples", 8))
     condition = tuple(cfg.get("condition") or ())
     threshold = entropy_threshold(model, train, samples=samples,
@@ -154,10 +156,12 @@ def with_views(
     )
     src_sha = _sha256(Path(src))
     arch = dict(meta["arch"])
-    arch.pop("views", None)
-    if views != 1:
-        arch["views"] = views
-    note = (f"with_views({views}) of {Path(src).name} (sha256 {src_sha[:12]}): weights unchanged, "
+    for key, value in (("views", views), ("shifts", shifts)):
+        arch.pop(key, None)
+        if value != 1:
+            arch[key] = value
+    how = f"{views}, shifts={shifts}" if shifts != 1 else f"{views}"
+    note = (f"with_views({how}) of {Path(src).name} (sha256 {src_sha[:12]}): weights unchanged, "
             "entropy threshold and temperature recomputed under that inference")  # fmt: skip
     old = meta.get("provenance")
     payload: dict[str, Any] = {

@@ -135,6 +135,8 @@ class Evaluation:
     examples: list[dict[str, Any]] = field(default_factory=list, repr=False)
     by_gsd: list[dict[str, Any]] = field(default_factory=list)
     curves: dict[str, PrecisionCoverage] = field(default_factory=dict, repr=False)
+    views: int = 1  # the inference the passes used (perception.mc.mc_predict)
+    shifts: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (without the example maps and the curves)."""
@@ -142,6 +144,8 @@ class Evaluation:
             "dataset": self.dataset,
             "mode": self.mode,
             "samples": self.samples,
+            "views": self.views,
+            "shifts": self.shifts,
             "entropy_threshold": self.threshold,
             "frames": len(self.per_image),
             "pooled": self.pooled,
@@ -389,10 +393,20 @@ def evaluate(
         examples=picks,
         by_gsd=by_gsd,
         curves=curves,
+        views=int(model.views),
+        shifts=int(model.shifts),
     )
 
 
 # --------------------------------------------------------------------------- reports
+
+
+def _inference(ev: Evaluation) -> str:
+    """`` over V views x P grid phases`` where the passes used more than the paper's one."""
+    if (ev.views, ev.shifts) == (1, 1):
+        return ""
+    phases = f" x {ev.shifts} grid phases" if ev.shifts != 1 else ""
+    return f" over {ev.views} view{'s' if ev.views != 1 else ''}{phases}"
 
 
 def _pct(x: float) -> str:
@@ -582,7 +596,7 @@ def write_report(
         )
         md.append(
             f"- **{key}**: {len(ev.per_image)} frames of `{ev.dataset}`, {ev.samples} MC "
-            f"samples, entropy threshold {ev.threshold:.4f} nats; {extra}. "
+            f"samples{_inference(ev)}, entropy threshold {ev.threshold:.4f} nats; {extra}. "
             f"Plots: {', '.join(plots)}."
         )
     if notes:

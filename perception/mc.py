@@ -12,7 +12,16 @@ Beyond the paper, ``views`` spreads the ``T`` passes over a dihedral test-time e
 turns), and its output is mapped back before the passes are pooled. The labels (slope and
 roughness) do not depend on the image's orientation, and training augments with the same
 symmetries, so each view is an equally valid reading of the frame; pooling them averages out
-what the network reads from the pixel grid's phase rather than from the terrain.
+what the network reads from the image's orientation rather than from the terrain.
+
+``shifts`` spreads them over phases of the logit grid as well. BICNet reads its logits off a
+grid ``model.grid_stride`` pixels apart (8 for the paper's head, 4 for the hires head) and
+upsamples them bilinearly, so what it can say between two grid points is an interpolation. A
+pass that sees the image shifted by half a grid cell (:data:`SHIFT_PHASES`: none, both axes,
+then each axis alone; reflected past the edge) reads the terrain at the points halfway between,
+and its output, shifted back, fills them in. A shift by a whole cell would only repeat the
+grid. The views and phases form ``V * P`` transforms; pass ``t`` sees transform ``t mod (V *
+P)``, the view varying fastest.
 """
 
 from __future__ import annotations
@@ -27,10 +36,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from perception.bicnet import BICNet, check_views, fold_batchnorm, mc_dropout
+from perception.bicnet import SHIFTS, BICNet, check_shifts, check_views, fold_batchnorm, mc_dropout
 
 __all__ = [
     "DIHEDRAL",
+    "SHIFT_PHASES",
     "MCResult",
     "mc_predict",
     "mc_predict_plain",
@@ -232,22 +242,74 @@ def _resolve_views(model: BICNet, views: int | None, samples: int, shape: tuple[
     return v
 
 
-def _view_batch(x: Tensor, views: int) -> Tensor:
-    """(N, C, H, W) -> (V*N, C, H, W): the batch under each of the first ``views`` symmetries."""
-    if views == 1:
+# Phases of the logit grid, in half cells (dy, dx): the first 1, 2 and 4 are the ``shifts``.
+SHIFT_PHASES: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (1, 0), (0, 1))
+
+
+def _resolve_shifts(model: BICNet, shifts: int | None, samples: int, views: int) -> int:
+    """The number of grid phases: ``shifts`` (default the model's), reduced to the largest of
+    :data:`~perception.bicnet.SHIFTS` that leaves every transform at least one of the
+    ``samples`` passes (``views * shifts <= samples``)."""
+    p = check_shifts(model.shifts if shifts is None else shifts)
+    return max(s for s in SHIFTS if s <= p and views * s <= samples)
+
+
+def _shift(x: Tensor, dy: int, dx: int) -> Tensor:
+    """``out[..., i, j] = x[..., i + dy, j + dx]``, reflected past the bottom and right edges."""
+    if not dy and not dx:
         return x
-    return torch.cat([fwd(x) for _, fwd, _ in DIHEDRAL[:views]])
+    lead, (h, w) = x.shape[:-2], x.shape[-2:]
+    y = torch.nn.functional.pad(x.reshape(-1, 1, h, w), (0, dx, 0, dy), mode="reflect")
+    return y[..., dy:, dx:].reshape(*lead, h, w)
 
 
-def _unview(logits: Tensor, rounds: int, views: int, n: int, samples: int) -> Tensor:
-    """(R*V*N, K, H, W) logits, round-major then view-major, mapped back to the image's
-    orientation and returned as the first ``samples`` passes (pass ``t = r * V + v``),
-    sample-major (samples*N, K, H, W)."""
-    if views == 1:
+def _unshift(x: Tensor, dy: int, dx: int) -> Tensor:
+    """The inverse of :func:`_shift` on outputs: ``out[..., i, j] = x[..., i - dy, j - dx]``,
+    the first rows and columns repeating the edge."""
+    if not dy and not dx:
+        return x
+    lead, (h, w) = x.shape[:-2], x.shape[-2:]
+    y = torch.nn.functional.pad(x.reshape(-1, 1, h, w), (dx, 0, dy, 0), mode="replicate")
+    return y[..., :h, :w].reshape(*lead, h, w)
+
+
+Transform = tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]
+
+
+def _transforms(model: BICNet, views: int, shifts: int) -> list[Transform]:
+    """(forward, inverse) of the ``views * shifts`` transforms, view-major within each phase:
+    transform ``p * V + v`` shifts the image by phase ``p`` and then applies symmetry ``v``."""
+    half = model.grid_stride // 2
+    out: list[Transform] = []
+    for py, px in SHIFT_PHASES[:shifts]:
+        dy, dx = py * half, px * half
+        for _, fwd, inv in DIHEDRAL[:views]:
+            if not dy and not dx:
+                out.append((fwd, inv))
+            else:
+                out.append((lambda x, f=fwd, a=dy, b=dx: f(_shift(x, a, b)),
+                            lambda o, g=inv, a=dy, b=dx: _unshift(g(o), a, b)))  # fmt: skip
+    return out
+
+
+def _view_batch(x: Tensor, transforms: list[Transform]) -> Tensor:
+    """(N, C, H, W) -> (K*N, C, H, W): the batch under each of the K ``transforms``."""
+    if len(transforms) == 1:
+        return x
+    return torch.cat([fwd(x) for fwd, _ in transforms])
+
+
+def _unview(logits: Tensor, rounds: int, transforms: list[Transform], n: int,
+            samples: int) -> Tensor:  # fmt: skip
+    """(R*K*N, K', H, W) logits, round-major then transform-major, mapped back to the image
+    and returned as the first ``samples`` passes (pass ``t = r * K + k``), sample-major
+    (samples*N, K', H, W)."""
+    k = len(transforms)
+    if k == 1:
         return logits[: samples * n]
-    lg = logits.reshape(rounds, views, n, *logits.shape[1:])
-    back = torch.stack([inv(lg[:, j]) for j, (_, _, inv) in enumerate(DIHEDRAL[:views])], 1)
-    return back.reshape(rounds * views * n, *logits.shape[1:])[: samples * n]
+    lg = logits.reshape(rounds, k, n, *logits.shape[1:])
+    back = torch.stack([inv(lg[:, j]) for j, (_, inv) in enumerate(transforms)], 1)
+    return back.reshape(rounds * k * n, *logits.shape[1:])[: samples * n]
 
 
 # model -> (weights signature, batch-norm-folded copy); refreshed when any weight changes.
@@ -307,6 +369,7 @@ def mc_predict(
     channels_last: bool | None = None,
     fold_bn: bool = True,
     views: int | None = None,
+    shifts: int | None = None,
 ) -> MCResult:
     """MC-dropout prediction with the deterministic prefix computed once.
 
@@ -326,15 +389,20 @@ def mc_predict(
     8 need a square image), each pass's output mapped back before pooling. The prefix runs once
     per view, stacked in one call; the number of remainder passes is still ``samples``. With one
     view the masks, and so the result, are exactly those of the paper's inference.
+    ``shifts`` (default ``model.shifts``, 1: none) adds that many phases of the logit grid
+    (see the module's docstring); the ``V * P`` transforms take the passes in turn, and
+    ``P`` is reduced where ``V * P`` would exceed ``samples``.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
     v = _resolve_views(model, views, samples, tuple(x.shape))
-    rounds = -(-samples // v)
-    x = _view_batch(x, v)
-    masks = [m.to(dev) for m in _sample_masks(model, rounds, v * n, seed)]
+    tf = _transforms(model, v, _resolve_shifts(model, shifts, samples, v))
+    k = len(tf)
+    rounds = -(-samples // k)
+    x = _view_batch(x, tf)
+    masks = [m.to(dev) for m in _sample_masks(model, rounds, k * n, seed)]
     cl = _use_channels_last(dev, x.shape[-2:]) if channels_last is None else channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
     model.to(dev)
@@ -342,7 +410,7 @@ def mc_predict(
         model = _folded(model)
     with mc_dropout(model), torch.inference_mode():
         state = model.prefix(x.to(dev).contiguous(memory_format=fmt)).to(memory_format=fmt)
-        nv = v * n
+        nv = k * n
         chunk = _chunk_size(batch_samples, rounds, nv * x.shape[-2] * x.shape[-1])
         reps = state.repeat(chunk) if chunk > 1 else state
         parts = []
@@ -352,7 +420,7 @@ def mc_predict(
             with _masks_set(model, [m[t0:t1].reshape((t1 - t0) * nv, -1) for m in masks]):
                 parts.append(model.remainder(st))
         logits = torch.cat(parts) if len(parts) > 1 else parts[0]
-        return _summarise(_unview(logits, rounds, v, n, samples), samples, n, single)
+        return _summarise(_unview(logits, rounds, tf, n, samples), samples, n, single)
 
 
 def mc_predict_plain(
@@ -363,28 +431,32 @@ def mc_predict_plain(
     *,
     device: str | torch.device | None = None,
     views: int | None = None,
+    shifts: int | None = None,
 ) -> MCResult:
     """Reference MC dropout: ``samples`` full forward passes, masks as in :func:`mc_predict`.
 
     Same arguments as :func:`mc_predict`; no prefix reuse, batching, channels_last or batch-norm
-    folding, so for the same ``seed`` the two agree to float rounding. With ``views``, pass ``t``
-    is one forward pass of the image under symmetry ``t mod V``, mapped back, one at a time.
+    folding, so for the same ``seed`` the two agree to float rounding. With ``views`` (and
+    ``shifts``), pass ``t`` is one forward pass of the image under transform ``t mod (V * P)``,
+    mapped back, one at a time.
     """
     _check_samples(samples)
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
     v = _resolve_views(model, views, samples, tuple(x.shape))
-    rounds = -(-samples // v)
-    # the masks of mc_predict: per round, one row per (view, image), view-major
-    masks = [m.to(dev) for m in _sample_masks(model, rounds, v * n, seed)]
+    tf = _transforms(model, v, _resolve_shifts(model, shifts, samples, v))
+    k = len(tf)
+    rounds = -(-samples // k)
+    # the masks of mc_predict: per round, one row per (transform, image), transform-major
+    masks = [m.to(dev) for m in _sample_masks(model, rounds, k * n, seed)]
     model.to(dev)
     x = x.to(dev)
     with mc_dropout(model), torch.inference_mode():
         parts = []
         for t in range(samples):
-            r, j = divmod(t, v)
-            _, fwd, inv = DIHEDRAL[j]
+            r, j = divmod(t, k)
+            fwd, inv = tf[j]
             with _masks_set(model, [m[r, j * n : (j + 1) * n] for m in masks]):
                 out = model(fwd(x))
             assert isinstance(out, Tensor)
@@ -440,6 +512,7 @@ def mc_predict_tiled(
     centre: bool = True,
     device: str | torch.device | None = None,
     views: int | None = None,
+    shifts: int | None = None,
 ) -> MCResult:
     """MC dropout over a large image as ``window`` x ``window`` tiles, blended.
 
@@ -452,7 +525,8 @@ def mc_predict_tiled(
     per-pass entropy are weighted means, ``entropy`` is the entropy of the pooled mean and
     ``mutual_info`` their difference (the BALD score of the pooled ensemble). Tile ``k`` draws
     its masks from ``(seed, k)``; when one tile covers the image this is :func:`mc_predict`
-    of it with ``seed``. ``views`` is passed on to :func:`mc_predict` for every tile.
+    of it with ``seed``. ``views`` and ``shifts`` are passed on to :func:`mc_predict` for every
+    tile.
     """
     img = np.asarray(image)
     if img.ndim not in (2, 3):
@@ -464,7 +538,8 @@ def mc_predict_tiled(
     tiles = [(y, x) for y in tile_origins(h, window, stride, centre)
              for x in tile_origins(w, window, stride, centre)]  # fmt: skip
     if len(tiles) == 1:
-        return mc_predict(model, img, samples=samples, seed=seed, device=device, views=views)
+        return mc_predict(model, img, samples=samples, seed=seed, device=device, views=views,
+                          shifts=shifts)  # fmt: skip
     wt = tile_weight(window, stride)
     w2 = wt[:, None] * wt[None, :]
     acc_w, acc_p, acc_e = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
@@ -475,7 +550,7 @@ def mc_predict_tiled(
             else int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0])
         )
         r = mc_predict(model, img[y : y + window, x : x + window], samples=samples, seed=s,
-                       device=device, views=views)  # fmt: skip
+                       device=device, views=views, shifts=shifts)  # fmt: skip
         sl = (slice(y, y + window), slice(x, x + window))
         acc_w[sl] += w2
         acc_p[sl] += w2 * r.prob_safe

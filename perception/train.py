@@ -474,6 +474,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         **({"aux_depth": True} if model.aux_depth else {}),
         **({"high_depth": model.high_depth} if model.high_depth else {}),
         **({"views": model.views} if model.views != 1 else {}),
+        **({"shifts": model.shifts} if model.shifts != 1 else {}),
     }
 
 

@@ -1,16 +1,21 @@
-"""Validation AUROC of P(safe) against the number of dihedral views the MC passes are spread over.
+"""Validation AUROC of P(safe) against the dihedral views and grid phases the MC passes use.
 
-For each checkpoint and each ``views`` in 1, 2, 4, 8 (``perception.mc.DIHEDRAL``), T = 8 MC passes
+For each checkpoint and each combination ``V:P`` of ``--combos`` (default ``views`` 1, 2, 4, 8
+of ``perception.mc.DIHEDRAL`` at one phase; ``P`` half-cell ``shifts`` of the logit grid, 1, 2
+or 4), T = 8 MC passes
 on every frame of the validation datasets (frame ``k``'s masks seeded with ``k``), the same 4,000
 labelled pixels a frame (seeded), pooled: AUROC of the MC-mean P(safe) for the safe label, its
 gain over one view with a 95 % bootstrap interval over frames (paired: the same frames and
 pixels). The views are chosen here, on validation; the test site is never read. Their cost is
-``python bench/bench_mc.py --head hires --views 1 2 4 8``.
+``python bench/bench_mc.py --head hires --views 1 2 4 8 [--shifts 1 2 4]``.
 
     python scripts/views_screen.py --checkpoint perception/weights/bicnet_ocams_lr3e-3.pt \\
         --val runs/data_ocams/{nightingale,kingfisher,osprey}_val --out docs/results/views_ocams.md
+    python scripts/views_screen.py ... --combos 1:1 8:1 1:2 1:4 2:4 4:2   # with grid phases
 
-About 1.5 min per checkpoint for 96 frames on 2 cores.
+With ``--by scene`` the interval resamples scenes (a terrain's frames together, since they are
+not independent) instead of frames. About 1.5 min per checkpoint for 96 frames on 2 cores
+at the default four rows.
 """
 
 from __future__ import annotations
@@ -29,7 +34,19 @@ from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
 from perception.train import load_checkpoint
 
-VIEWS = (1, 2, 4, 8)
+DEFAULT_COMBOS = ("1:1", "2:1", "4:1", "8:1")
+
+
+def _combo(text: str) -> tuple[int, int]:
+    """``"V:P"`` (or ``"V"``) as (views, shifts), checked."""
+    from perception.bicnet import check_shifts, check_views
+
+    v, _, p = text.partition(":")
+    try:
+        return check_views(int(v)), check_shifts(int(p or 1))
+    except ValueError as exc:
+        msg = f"{text!r}: want VIEWS:SHIFTS, e.g. 8:1 or 2:4 ({exc})"
+        raise argparse.ArgumentTypeError(msg) from None
 
 
 def main() -> None:
@@ -39,12 +56,23 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
     ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
     ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the frames")
+    ap.add_argument("--combos", nargs="+", type=_combo,
+                    default=[_combo(c) for c in DEFAULT_COMBOS], metavar="V:P",
+                    help="views:shifts to score (default: views 1, 2, 4, 8 at one phase); 1:1, "
+                    "the paper's inference, is always scored")  # fmt: skip
+    ap.add_argument("--against", type=_combo, default=(1, 1), metavar="V:P",
+                    help="the row the gains are measured from (default 1:1)")  # fmt: skip
+    ap.add_argument("--by", choices=("frame", "scene"), default="frame",
+                    help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
     args = ap.parse_args()
+    combos = list(dict.fromkeys([(1, 1), args.against, *args.combos]))
+    ref = args.against
 
     model, meta = load_checkpoint(args.checkpoint)
     rng = np.random.default_rng(0)
-    probs: dict[int, list[np.ndarray]] = {v: [] for v in VIEWS}
-    labels, frame_of = [], []
+    probs: dict[tuple[int, int], list[np.ndarray]] = {c: [] for c in combos}
+    labels, frame_of, scene_of = [], [], []
+    scenes: dict[tuple[str, int], int] = {}
     k = 0
     for root in args.val:
         ds = Dataset(root)
@@ -55,49 +83,56 @@ def main() -> None:
             idx = rng.choice(idx, size=min(args.pixels, idx.size), replace=False)
             labels.append(lab[idx])
             frame_of.append(np.full(idx.size, k))
+            scene = scenes.setdefault((root, int(ds.listed(i)["scene_seed"])), len(scenes))
+            scene_of.append(np.full(idx.size, scene))
             x = model_input(model, f.image, f.metadata)
-            for v in VIEWS:
-                probs[v].append(mc_predict(model, x, 8, seed=k, views=v).prob_safe.ravel()[idx])
+            for v, sh in combos:
+                r = mc_predict(model, x, 8, seed=k, views=v, shifts=sh)
+                probs[v, sh].append(r.prob_safe.ravel()[idx])
             k += 1
     lab = np.concatenate(labels)
-    fr = np.concatenate(frame_of)
+    fr = np.concatenate(frame_of if args.by == "frame" else scene_of)
     p = {v: np.concatenate(x) for v, x in probs.items()}
-    base = auroc(p[1], lab)
+    base = auroc(p[ref], lab)
     rows = []
-    for v in VIEWS:
-        a = auroc(p[v], lab)
+    for v, sh in combos:
+        a = auroc(p[v, sh], lab)
         lo, hi = (
-            auroc_difference_interval(p[v], p[1], lab, fr, n_boot=args.boot)
-            if v > 1
+            auroc_difference_interval(p[v, sh], p[ref], lab, fr, n_boot=args.boot)
+            if (v, sh) != ref
             else (0.0, 0.0)
         )
         rows.append({
-            "views": v, "auroc": a, "gain": a - base,
+            "views": v, "shifts": sh, "auroc": a, "gain": a - base,
             "gain_lo": lo,
             "gain_hi": hi,
         })  # fmt: skip
     lines = [
-        f"# Dihedral views on validation: `{args.checkpoint}`",
+        f"# Dihedral views and grid phases: `{args.checkpoint}`",
         "",
         f"`python scripts/views_screen.py --checkpoint {args.checkpoint} "
-        f"--val {' '.join(args.val)}`",
+        f"--val {' '.join(args.val)} --combos {' '.join(f'{v}:{sh}' for v, sh in combos)} "
+        f"--against {ref[0]}:{ref[1]} --by {args.by}`",
         "",
-        f"{k} validation frames, T = 8 MC passes, {args.pixels} labelled pixels a frame, pooled; "
-        f"gain against 1 view with a 95 % bootstrap interval over frames ({args.boot} resamples, "
-        "paired).",
+        f"{k} frames ({len(scenes)} scenes), T = 8 MC passes, {args.pixels} labelled pixels a "
+        f"frame, pooled; gain against {ref[0]} view(s) at {ref[1]} phase(s) with a 95 % "
+        f"bootstrap interval over {args.by}s "
+        f"({args.boot} resamples, paired). Shifts: phases of the logit grid, half a cell "
+        f"({model.grid_stride // 2} px) apart.",
         "",
-        "| views | AUROC of P(safe) | gain over 1 view |",
-        "|---:|---:|---|",
+        f"| views | shifts | AUROC of P(safe) | gain over {ref[0]}:{ref[1]} |",
+        "|---:|---:|---:|---|",
     ]
     for r in rows:
         gain = f"{r['gain']:+.4f} [{r['gain_lo']:+.4f}, {r['gain_hi']:+.4f}]"
-        gain = "" if r["views"] == 1 else gain
-        lines.append(f"| {r['views']} | {r['auroc']:.4f} | {gain} |")
+        gain = "" if (r["views"], r["shifts"]) == ref else gain
+        lines.append(f"| {r['views']} | {r['shifts']} | {r['auroc']:.4f} | {gain} |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
-        {"checkpoint": args.checkpoint, "val": args.val, "frames": k, "rows": rows}, indent=2
+        {"checkpoint": args.checkpoint, "val": args.val, "frames": k, "scenes": len(scenes),
+         "by": args.by, "against": list(ref), "rows": rows}, indent=2
     ).encode())  # fmt: skip
     print("\n".join(lines))
 

@@ -350,3 +350,24 @@ def test_the_shipped_run_is_recognised_from_a_manifest_written_before_looks(
     changed["generator"]["sun_incidence_deg"] = [20.0, 80.0]  # frames drawn otherwise
     (other / "manifest.json").write_bytes(json_bytes(changed))
     assert not ex._is_shipped_run(spec, other.parent, 1, 0)
+
+
+def test_cli_evaluate_overrides_the_inference_and_the_report_says_so(
+    data: Path, tmp_path: Path
+) -> None:
+    import json
+
+    from perception.default import load_default
+
+    args = ["evaluate", "--data", str(data), "--samples", "4", "--views", "2", "--shifts", "2"]
+    assert main([*args, "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / f"{data.name}.json").read_text())
+    (row,) = doc["results"].values()
+    assert (row["views"], row["shifts"]) == (2, 2)
+    assert "over 2 views x 2 grid phases" in (tmp_path / f"{data.name}.md").read_text()
+    # the same as evaluating the checkpoint with those settings; its threshold is kept
+    model, meta = load_default()
+    model.views, model.shifts = 2, 2
+    ev = evaluate(model, data, threshold=meta["entropy_threshold"], samples=4, progress=False)
+    assert ev.extra["auroc"] == row["extra"]["auroc"]
+    assert row["entropy_threshold"] == meta["entropy_threshold"]

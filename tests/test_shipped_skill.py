@@ -89,10 +89,12 @@ def test_a_random_official_bicnet_fails_its_bar(frames, seed: int) -> None:
 # default's bar on frames of its look. It is not meant for legacy frames, and says so: it records
 # its look, and predicts with the 8 dihedral views chosen on validation.
 # The same regime on four times the frames for twice the schedule (scripts/data_perception.sh,
-# bicnet_ocams_x4_len2.pt, 0.890 on these frames) is held to the same bar.
+# bicnet_ocams_x4_len2.pt, 0.890 on these frames) is held to the same bar; it predicts with 4
+# views at 2 phases of its logit grid, chosen so on validation.
 WEIGHTS = Path(__file__).resolve().parents[1] / "perception" / "weights"
 OCAMS = WEIGHTS / "bicnet_ocams_lr3e-3.pt"
 OCAMS_CANDIDATES = [OCAMS, WEIGHTS / "bicnet_ocams_x4_len2.pt"]
+INFERENCE = {OCAMS.name: (8, 1), "bicnet_ocams_x4_len2.pt": (4, 2)}  # (views, shifts)
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +105,8 @@ def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
 @pytest.mark.parametrize("path", OCAMS_CANDIDATES, ids=lambda p: p.stem)
 def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames, path: Path) -> None:
     model, meta = load_checkpoint(path)
-    assert model.head == "hires" and model.views == 8 and meta["looks"] == ["ocams"]
+    assert model.head == "hires" and meta["looks"] == ["ocams"]
+    assert (model.views, model.shifts) == INFERENCE[path.name]
     got = _auroc(model, ocams_frames)
     assert got >= SKILL_AUROC, (got, meta.get("provenance"))
     # the same poses and labels: the look changes the image only

@@ -32,3 +32,18 @@ def tiny_train_val(tmp_path_factory) -> dict[str, Path]:
         ),
         "val": generate_dataset(root / "osprey", site="osprey", frames=2, seed=2, **small),
     }
+
+
+@pytest.fixture(scope="session")
+def finished_hires_run(tiny_train_val, tmp_path_factory) -> Path:
+    """A one-epoch hires run on ``tiny_train_val`` (T = 4, 3 threshold images, seed 3), for the
+    tests of checkpoints rewritten with another inference."""
+    from perception.train import TrainConfig, train
+
+    cfg = TrainConfig(train_dirs=(str(tiny_train_val["train"]),),
+                      val_dirs=(str(tiny_train_val["val"]),), epochs=1, batch_size=2,
+                      crop_size=32, mc_samples=4, threshold_images=3, seed=3, head="hires",
+                      dropout=0.2)  # fmt: skip
+    run = tmp_path_factory.mktemp("hires_run")
+    train(cfg, run, progress=False)
+    return run

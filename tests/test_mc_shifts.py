@@ -9,30 +9,11 @@ import torch
 
 from perception.bicnet import BICNet, check_shifts
 from perception.mc import mc_predict, mc_predict_plain, mc_predict_tiled
+from tests._mc_nets import eval_prob as _eval_prob
+from tests._mc_nets import image as _image
+from tests._mc_nets import net as _net
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def _net(dropout: float, seed: int = 0, head: str = "hires", **kw: object) -> BICNet:
-    torch.manual_seed(seed)
-    model = BICNet(head=head, dropout=dropout, **kw).eval()
-    with torch.no_grad():  # random batch-norm statistics, so the net is far from symmetric
-        for m in model.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 1.5)
-    return model
-
-
-def _image(h: int = 64, w: int = 64, seed: int = 0) -> np.ndarray:
-    return (np.random.default_rng(seed).random((h, w)) * 255).astype(np.uint8)
-
-
-def _eval_prob(model: BICNet, img: np.ndarray) -> np.ndarray:
-    x = torch.from_numpy(np.ascontiguousarray(img)).float().div(255.0)[None, None]
-    with torch.no_grad():
-        out = model(x)
-    return torch.softmax(out, 1)[0, 1].numpy()
 
 
 def _np_shift(img: np.ndarray, dy: int, dx: int) -> np.ndarray:
@@ -121,16 +102,14 @@ def test_one_phase_is_unchanged_and_phases_give_way_to_views_when_passes_are_few
     assert np.array_equal(two.prob_safe, four.prob_safe)
 
 
-def test_the_models_shifts_are_the_default_and_tiles_pass_them_on() -> None:
-    plain = _net(0.3, seed=3)
-    shifted = _net(0.3, seed=3, shifts=4)
+def test_tiles_pass_the_shifts_on() -> None:
+    # (the checkpoint's own shifts as the default: test_mc_views.py, with the views)
+    model = _net(0.3, seed=3)
     img = _image(seed=6)
-    a = mc_predict(shifted, img, samples=8, seed=1)
-    b = mc_predict(plain, img, samples=8, seed=1, shifts=4)
-    np.testing.assert_array_equal(a.prob_safe, b.prob_safe)
-    assert not np.array_equal(a.prob_safe, mc_predict(shifted, img, 8, seed=1, shifts=1).prob_safe)
-    t = mc_predict_tiled(plain, img, window=64, samples=8, seed=1, shifts=4)
+    b = mc_predict(model, img, samples=8, seed=1, shifts=4)
+    t = mc_predict_tiled(model, img, window=64, samples=8, seed=1, shifts=4)
     np.testing.assert_array_equal(t.prob_safe, b.prob_safe)  # one tile: mc_predict itself
+    assert not np.array_equal(t.prob_safe, mc_predict(model, img, 8, seed=1).prob_safe)
 
 
 def test_bad_shifts_are_refused() -> None:
@@ -143,21 +122,8 @@ def test_bad_shifts_are_refused() -> None:
         mc_predict(_net(0.1), _image(), samples=8, shifts=8)
 
 
-@pytest.fixture(scope="module")
-def finished_run(tiny_train_val, tmp_path_factory):
-    from perception.train import TrainConfig, train
-
-    cfg = TrainConfig(train_dirs=(str(tiny_train_val["train"]),),
-                      val_dirs=(str(tiny_train_val["val"]),), epochs=1, batch_size=2,
-                      crop_size=32, mc_samples=4, threshold_images=3, seed=3, head="hires",
-                      dropout=0.2)  # fmt: skip
-    run = tmp_path_factory.mktemp("shifts_run")
-    train(cfg, run, progress=False)
-    return run
-
-
 def test_with_views_records_shifts_and_recomputes_the_threshold_under_them(
-    finished_run, tiny_train_val, tmp_path
+    finished_hires_run, tiny_train_val, tmp_path
 ) -> None:
     import math
 
@@ -165,8 +131,8 @@ def test_with_views_records_shifts_and_recomputes_the_threshold_under_them(
     from perception.default import with_views
     from perception.train import entropy_threshold, load_checkpoint
 
-    out = with_views(finished_run / "best.pt", tmp_path / "shifted.pt", 2, shifts=2)
-    m0, meta0 = load_checkpoint(finished_run / "best.pt")
+    out = with_views(finished_hires_run / "best.pt", tmp_path / "shifted.pt", 2, shifts=2)
+    m0, meta0 = load_checkpoint(finished_hires_run / "best.pt")
     m, meta = load_checkpoint(out)
     assert (m.views, m.shifts) == (2, 2) and meta["arch"]["shifts"] == 2
     assert "shifts" not in meta0["arch"] and m0.shifts == 1

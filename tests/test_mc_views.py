@@ -12,7 +12,10 @@ import torch
 
 from perception.bicnet import BICNet, check_views
 from perception.mc import mc_predict, mc_predict_plain
-from perception.train import TrainConfig, load_checkpoint, train
+from perception.train import load_checkpoint
+from tests._mc_nets import eval_prob as _eval_prob
+from tests._mc_nets import image as _image
+from tests._mc_nets import net as _net
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -28,29 +31,6 @@ NUMPY_D4 = [
     (lambda a: np.rot90(a, -1), lambda a: np.rot90(a, 1)),
     (lambda a: np.rot90(a, 2).T, lambda a: np.rot90(a.T, 2)),
 ]
-
-
-def _net(dropout: float, seed: int = 0, **kw: object) -> BICNet:
-    torch.manual_seed(seed)
-    model = BICNet(head="hires", dropout=dropout, **kw).eval()
-    with torch.no_grad():  # random batch-norm statistics, so the net is far from symmetric
-        for m in model.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 1.5)
-    return model
-
-
-def _image(h: int = 64, w: int = 64, seed: int = 0) -> np.ndarray:
-    return (np.random.default_rng(seed).random((h, w)) * 255).astype(np.uint8)
-
-
-def _eval_prob(model: BICNet, img: np.ndarray) -> np.ndarray:
-    """P(safe) of one deterministic eval-mode forward pass (no dropout: p = 0)."""
-    x = torch.from_numpy(np.ascontiguousarray(img)).float().div(255.0)[None, None]
-    with torch.no_grad():
-        out = model(x)
-    return torch.softmax(out, 1)[0, 1].numpy()
 
 
 @pytest.mark.parametrize("views", [2, 4, 8])
@@ -111,14 +91,15 @@ def test_one_view_is_the_papers_inference_and_views_cap_at_samples() -> None:
     assert np.array_equal(two.prob_safe, capped.prob_safe)
 
 
-def test_the_models_views_are_the_default() -> None:
+@pytest.mark.parametrize(("key", "value"), [("views", 8), ("shifts", 4)])
+def test_the_models_inference_settings_are_the_default(key: str, value: int) -> None:
     plain = _net(0.3, seed=3)
-    eight = _net(0.3, seed=3, views=8)
+    set_ = _net(0.3, seed=3, **{key: value})
     img = _image(seed=5)
-    a = mc_predict(eight, img, samples=8, seed=1)
-    b = mc_predict(plain, img, samples=8, seed=1, views=8)
+    a = mc_predict(set_, img, samples=8, seed=1)
+    b = mc_predict(plain, img, samples=8, seed=1, **{key: value})
     np.testing.assert_array_equal(a.prob_safe, b.prob_safe)
-    c = mc_predict(eight, img, samples=8, seed=1, views=1)
+    c = mc_predict(set_, img, samples=8, seed=1, **{key: 1})
     assert not np.array_equal(a.prob_safe, c.prob_safe)
 
 
@@ -134,25 +115,16 @@ def test_bad_views_are_refused_with_what_to_do() -> None:
     mc_predict(model, _image(64, 96), samples=8, views=4)  # flips keep the shape: fine
 
 
-@pytest.fixture(scope="module")
-def finished_run(tiny_train_val, tmp_path_factory) -> Path:
-    cfg = TrainConfig(train_dirs=(str(tiny_train_val["train"]),),
-                      val_dirs=(str(tiny_train_val["val"]),), epochs=1, batch_size=2,
-                      crop_size=32, mc_samples=4, threshold_images=3, seed=3, head="hires",
-                      dropout=0.2)  # fmt: skip
-    run = tmp_path_factory.mktemp("views_run")
-    train(cfg, run, progress=False)
-    return run
-
-
 def test_with_views_records_views_and_recomputes_what_depends_on_them(
-    finished_run: Path, tiny_train_val, tmp_path: Path
+    finished_hires_run: Path, tiny_train_val, tmp_path: Path
 ) -> None:
     from hd_gym.dataset import Dataset
     from perception.default import export_checkpoint, with_views
     from perception.train import entropy_threshold
 
-    shipped = export_checkpoint(finished_run / "best.pt", tmp_path / "one.pt", provenance="test")
+    shipped = export_checkpoint(
+        finished_hires_run / "best.pt", tmp_path / "one.pt", provenance="test"
+    )
     out = with_views(shipped, tmp_path / "eight.pt", 4)
     m1, meta1 = load_checkpoint(shipped)
     m4, meta4 = load_checkpoint(out)
@@ -176,13 +148,13 @@ def test_with_views_records_views_and_recomputes_what_depends_on_them(
 
 
 def test_with_views_refuses_datasets_that_are_not_the_runs(
-    finished_run: Path, tiny_train_val, tmp_path: Path
+    finished_hires_run: Path, tiny_train_val, tmp_path: Path
 ) -> None:
     from perception.default import with_views
 
     with pytest.raises(ValueError, match="is not one of the train_dirs"):
-        with_views(finished_run / "best.pt", tmp_path / "x.pt", 8,
+        with_views(finished_hires_run / "best.pt", tmp_path / "x.pt", 8,
                    train_dirs=[tiny_train_val["val"]],
                    val_dirs=[tiny_train_val["val"]])  # fmt: skip
     with pytest.raises(ValueError, match="is not a dataset"):
-        with_views(finished_run / "best.pt", tmp_path / "x.pt", 8, train_dirs=[tmp_path])
+        with_views(finished_hires_run / "best.pt", tmp_path / "x.pt", 8, train_dirs=[tmp_path])

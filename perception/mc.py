@@ -280,16 +280,27 @@ def _transforms(model: BICNet, views: int, shifts: int) -> list[Transform]:
     """(forward, inverse) of the ``views * shifts`` transforms, view-major within each phase:
     transform ``p * V + v`` shifts the image by phase ``p`` and then applies symmetry ``v``."""
     half = model.grid_stride // 2
-    out: list[Transform] = []
-    for py, px in SHIFT_PHASES[:shifts]:
-        dy, dx = py * half, px * half
-        for _, fwd, inv in DIHEDRAL[:views]:
-            if not dy and not dx:
-                out.append((fwd, inv))
-            else:
-                out.append((lambda x, f=fwd, a=dy, b=dx: f(_shift(x, a, b)),
-                            lambda o, g=inv, a=dy, b=dx: _unshift(g(o), a, b)))  # fmt: skip
-    return out
+    return [(lambda x, f=fwd, a=py * half, b=px * half: f(_shift(x, a, b)),
+             lambda o, g=inv, a=py * half, b=px * half: _unshift(g(o), a, b))
+            for py, px in SHIFT_PHASES[:shifts] for _, fwd, inv in DIHEDRAL[:views]]  # fmt: skip
+
+
+def _plan(
+    model: BICNet,
+    x: Tensor,
+    samples: int,
+    seed: int | None,
+    views: int | None,
+    shifts: int | None,
+    dev: torch.device,
+) -> tuple[list[Transform], int, list[Tensor]]:
+    """What both MC paths share: the transforms of the (N, C, H, W) batch ``x``, the rounds of
+    passes over them and each dropout site's masks, (rounds, K*N, C) transform-major."""
+    v = _resolve_views(model, views, samples, tuple(x.shape))
+    tf = _transforms(model, v, _resolve_shifts(model, shifts, samples, v))
+    rounds = -(-samples // len(tf))
+    masks = [m.to(dev) for m in _sample_masks(model, rounds, len(tf) * x.shape[0], seed)]
+    return tf, rounds, masks
 
 
 def _view_batch(x: Tensor, transforms: list[Transform]) -> Tensor:
@@ -397,12 +408,8 @@ def mc_predict(
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
-    v = _resolve_views(model, views, samples, tuple(x.shape))
-    tf = _transforms(model, v, _resolve_shifts(model, shifts, samples, v))
-    k = len(tf)
-    rounds = -(-samples // k)
+    tf, rounds, masks = _plan(model, x, samples, seed, views, shifts, dev)
     x = _view_batch(x, tf)
-    masks = [m.to(dev) for m in _sample_masks(model, rounds, k * n, seed)]
     cl = _use_channels_last(dev, x.shape[-2:]) if channels_last is None else channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
     model.to(dev)
@@ -410,7 +417,7 @@ def mc_predict(
         model = _folded(model)
     with mc_dropout(model), torch.inference_mode():
         state = model.prefix(x.to(dev).contiguous(memory_format=fmt)).to(memory_format=fmt)
-        nv = k * n
+        nv = len(tf) * n
         chunk = _chunk_size(batch_samples, rounds, nv * x.shape[-2] * x.shape[-1])
         reps = state.repeat(chunk) if chunk > 1 else state
         parts = []
@@ -444,18 +451,13 @@ def mc_predict_plain(
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     x, single = _as_batch(model, image)
     n = x.shape[0]
-    v = _resolve_views(model, views, samples, tuple(x.shape))
-    tf = _transforms(model, v, _resolve_shifts(model, shifts, samples, v))
-    k = len(tf)
-    rounds = -(-samples // k)
-    # the masks of mc_predict: per round, one row per (transform, image), transform-major
-    masks = [m.to(dev) for m in _sample_masks(model, rounds, k * n, seed)]
+    tf, _, masks = _plan(model, x, samples, seed, views, shifts, dev)  # mc_predict's masks
     model.to(dev)
     x = x.to(dev)
     with mc_dropout(model), torch.inference_mode():
         parts = []
         for t in range(samples):
-            r, j = divmod(t, k)
+            r, j = divmod(t, len(tf))
             fwd, inv = tf[j]
             with _masks_set(model, [m[r, j * n : (j + 1) * n] for m in masks]):
                 out = model(fwd(x))

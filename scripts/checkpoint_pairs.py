@@ -78,11 +78,13 @@ def common_args(ap: argparse.ArgumentParser, pixels: int) -> None:
     ap.add_argument("--pixels", type=int, default=pixels, help="labelled pixels sampled a frame")
 
 
-def predict(model, frames: list, samples: int, views: int, desc: str) -> np.ndarray:
-    """MC-mean P(safe) at the sampled pixels of ``frames``, frame ``j``'s masks seeded with j."""
+def predict(model, frames: list, samples: int, views: int, desc: str,
+            shifts: int = 1) -> np.ndarray:  # fmt: skip
+    """MC-mean P(safe) at the sampled pixels of ``frames``, frame ``j``'s masks seeded with j,
+    with ``views`` and ``shifts`` as given (not the checkpoint's own)."""
     return np.concatenate([
         mc_predict(model, model_input(model, f.image, f.metadata), samples, seed=j,
-                   views=views).prob_safe.ravel()[idx]
+                   views=views, shifts=shifts).prob_safe.ravel()[idx]
         for j, (f, idx) in enumerate(tqdm(frames, desc=desc))
     ])  # fmt: skip
 

@@ -22,17 +22,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
-
-from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
-from perception.condition import model_input
-from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
+from perception.metrics import auroc, auroc_difference_interval
 from perception.train import load_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkpoint_pairs import _sample, predict  # noqa: E402  (its seeded pixels and MC masks)
 
 DEFAULT_COMBOS = ("1:1", "2:1", "4:1", "8:1")
 
@@ -69,30 +67,12 @@ def main() -> None:
     ref = args.against
 
     model, meta = load_checkpoint(args.checkpoint)
-    rng = np.random.default_rng(0)
-    probs: dict[tuple[int, int], list[np.ndarray]] = {c: [] for c in combos}
-    labels, frame_of, scene_of = [], [], []
-    scenes: dict[tuple[str, int], int] = {}
-    k = 0
-    for root in args.val:
-        ds = Dataset(root)
-        for i in tqdm(range(len(ds)), desc=Path(root).name, unit="frame"):
-            f = ds[i]
-            lab = f.labels[ds.mode].ravel()
-            idx = np.flatnonzero(lab != IGNORE_LABEL)
-            idx = rng.choice(idx, size=min(args.pixels, idx.size), replace=False)
-            labels.append(lab[idx])
-            frame_of.append(np.full(idx.size, k))
-            scene = scenes.setdefault((root, int(ds.listed(i)["scene_seed"])), len(scenes))
-            scene_of.append(np.full(idx.size, scene))
-            x = model_input(model, f.image, f.metadata)
-            for v, sh in combos:
-                r = mc_predict(model, x, 8, seed=k, views=v, shifts=sh)
-                probs[v, sh].append(r.prob_safe.ravel()[idx])
-            k += 1
-    lab = np.concatenate(labels)
-    fr = np.concatenate(frame_of if args.by == "frame" else scene_of)
-    p = {v: np.concatenate(x) for v, x in probs.items()}
+    frames, lab, fr, sc = _sample(args.val, args.pixels)
+    if args.by == "scene":
+        fr = sc
+    p = {(v, sh): predict(model, frames, 8, v, f"{v} views x {sh} phases", shifts=sh)
+         for v, sh in combos}  # fmt: skip
+    k, n_scenes = len(frames), int(sc.max()) + 1
     base = auroc(p[ref], lab)
     rows = []
     for v, sh in combos:
@@ -114,7 +94,7 @@ def main() -> None:
         f"--val {' '.join(args.val)} --combos {' '.join(f'{v}:{sh}' for v, sh in combos)} "
         f"--against {ref[0]}:{ref[1]} --by {args.by}`",
         "",
-        f"{k} frames ({len(scenes)} scenes), T = 8 MC passes, {args.pixels} labelled pixels a "
+        f"{k} frames ({n_scenes} scenes), T = 8 MC passes, {args.pixels} labelled pixels a "
         f"frame, pooled; gain against {ref[0]} view(s) at {ref[1]} phase(s) with a 95 % "
         f"bootstrap interval over {args.by}s "
         f"({args.boot} resamples, paired). Shifts: phases of the logit grid, half a cell "
@@ -131,7 +111,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
-        {"checkpoint": args.checkpoint, "val": args.val, "frames": k, "scenes": len(scenes),
+        {"checkpoint": args.checkpoint, "val": args.val, "frames": k, "scenes": n_scenes,
          "by": args.by, "against": list(ref), "rows": rows}, indent=2
     ).encode())  # fmt: skip
     print("\n".join(lines))

@@ -10,24 +10,19 @@ import pytest
 import torch
 
 from hd_gym.cli import main
-from hd_gym.dataset import generate_dataset
 from perception.bicnet import BICNet, cascade_loss
 from perception.distill import distill_loss, teacher_probabilities
 from perception.train import TrainConfig, init_from, load_checkpoint, train
 
-SMALL = dict(size=64, extent_m=12.8, progress=False, renderer="raycast")
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("init_data")
-    return {
-        "train": generate_dataset(root / "kf", site="kingfisher", frames=2, seed=3, **SMALL),
-        "val": generate_dataset(root / "osprey", site="osprey", frames=1, seed=4, **SMALL),
-    }
+def data(tiny_train_val) -> dict[str, Path]:
+    """The training tests' tiny datasets (conftest)."""
+    return tiny_train_val
 
 
 def _config(data: dict[str, Path], **kw: object) -> TrainConfig:

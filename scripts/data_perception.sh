@@ -14,6 +14,9 @@
 # LENGTH=L trains L times as long (60 * L / FACTOR epochs, the poly schedule stretched over
 # them; default 1), into OUT ..._x${FACTOR}_len${L} when L is not 1. HEAD=official trains the
 # paper's topology instead of the hires head (same regime otherwise), into OUT ..._official.
+# MODE=roughness_only trains on the roughness-only labels (experiment 1's second row; the
+# datasets are the same, each frame holds both modes' labels), into OUT ..._rough; best.pt is
+# then chosen by validation AUROC on the roughness-only labels, and SANDPIPER=1 reads them.
 #
 # Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
 # epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
@@ -29,6 +32,7 @@ DATA=${DATA:-runs/data_ocams_x$FACTOR}
 VAL=${VAL:-runs/data_ocams}
 LENGTH=${LENGTH:-1}
 HEAD=${HEAD:-hires}
+MODE=${MODE:-slope_roughness}
 suffix=""
 [ "$LENGTH" != 1 ] && suffix="_len$LENGTH"
 head_env=""  # in the shipped provenance: the hires head's reads as it always did
@@ -36,6 +40,13 @@ case "$HEAD" in
     hires) ;;
     official) suffix="${suffix}_official" head_env=" HEAD=official" ;;
     *) echo "HEAD must be hires or official, got HEAD=$HEAD" >&2; exit 2 ;;
+esac
+mode_args=()
+case "$MODE" in
+    slope_roughness) ;;
+    roughness_only) suffix="${suffix}_rough" head_env="$head_env MODE=roughness_only"
+        mode_args=(--label-mode roughness_only) ;;
+    *) echo "MODE must be slope_roughness or roughness_only, got MODE=$MODE" >&2; exit 2 ;;
 esac
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}
@@ -53,13 +64,13 @@ for site in nightingale kingfisher osprey; do
         --look ocams --workers "$WORKERS"
 done
 VAL="$VAL" BIN="$BIN" bash scripts/train_nko.sh "$DATA" "$OUT" --lr 3e-3 --epochs "$epochs" \
-    --head "$HEAD"
+    --head "$HEAD" "${mode_args[@]}"
 if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish
     exit 0
 fi
 if [ -n "${SANDPIPER:-}" ]; then
-    BIN="$BIN" WORKERS="${WORKERS:-2}" bash scripts/sandpiper_ocams.sh "$OUT/best.pt" \
-        "$OUT/eval" "$VAL"
+    BIN="$BIN" WORKERS="${WORKERS:-2}" MODE="$MODE" bash scripts/sandpiper_ocams.sh \
+        "$OUT/best.pt" "$OUT/eval" "$VAL"
 fi
 if [ -n "${SHIP:-}" ]; then  # a packaged candidate (not the default: it reads ocams frames only)
     commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)

@@ -47,9 +47,12 @@ def _parse_set(text: str) -> tuple[str, list[str]]:
     return name, [d for d in dirs.split(",") if d]
 
 
-def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+def _sample(
+    roots: list[str], pixels: int, mode: str | None = None
+) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
     """The frames of ``roots`` with the labelled pixels drawn from each (seeded, rng 0), each
-    pixel's label, its frame index and its scene index (one per dataset and terrain seed)."""
+    pixel's label, its frame index and its scene index (one per dataset and terrain seed).
+    ``mode``: the hazard mode whose labels are read (default each dataset's own)."""
     rng = np.random.default_rng(0)
     frames, labels, frame_of, scene_of = [], [], [], []
     scenes: dict[tuple[str, int], int] = {}
@@ -57,7 +60,7 @@ def _sample(roots: list[str], pixels: int) -> tuple[list, np.ndarray, np.ndarray
         ds = Dataset(root)
         for i in range(len(ds)):
             f = ds[i]
-            lab = f.labels[ds.mode].ravel()
+            lab = f.labels[mode or ds.mode].ravel()
             idx = np.flatnonzero(lab != IGNORE_LABEL)
             idx = rng.choice(idx, size=min(pixels, idx.size), replace=False)
             frames.append((f, idx))

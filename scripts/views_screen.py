@@ -26,6 +26,7 @@ import json
 import sys
 from pathlib import Path
 
+from hd_gym.dataset import MODES
 from hd_gym.files import write_atomic
 from perception.metrics import auroc, auroc_difference_interval
 from perception.train import load_checkpoint
@@ -71,6 +72,8 @@ def main() -> None:
                     "8 passes); 1:1, the paper's inference, is always scored")  # fmt: skip
     ap.add_argument("--against", type=_combo, default=(1, 1, 8), metavar="V:P",
                     help="the row the gains are measured from (default 1:1)")  # fmt: skip
+    ap.add_argument("--mode", choices=MODES, default=None,
+                    help="the labels scored (default: the datasets' own mode)")  # fmt: skip
     ap.add_argument("--by", choices=("frame", "scene"), default="frame",
                     help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
     args = ap.parse_args()
@@ -78,7 +81,7 @@ def main() -> None:
     ref = args.against
 
     model, meta = load_checkpoint(args.checkpoint)
-    frames, lab, fr, sc = _sample(args.val, args.pixels)
+    frames, lab, fr, sc = _sample(args.val, args.pixels, args.mode)
     if args.by == "scene":
         fr = sc
     p = {(v, sh, t): predict(model, frames, t, v, f"{v} views x {sh} phases, T = {t}", shifts=sh)
@@ -103,7 +106,8 @@ def main() -> None:
         "",
         f"`python scripts/views_screen.py --checkpoint {args.checkpoint} "
         f"--val {' '.join(args.val)} --combos {' '.join(_name(c) for c in combos)} "
-        f"--against {_name(ref)} --by {args.by}`",
+        f"--against {_name(ref)} --by {args.by}"
+        + (f" --mode {args.mode}`" if args.mode else "`"),
         "",
         f"{k} frames ({n_scenes} scenes), T = 8 MC passes unless a row says otherwise, "
         f"{args.pixels} labelled pixels a frame, pooled; gain against {ref[0]} view(s) at "
@@ -126,7 +130,7 @@ def main() -> None:
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
         {"checkpoint": args.checkpoint, "val": args.val, "frames": k, "scenes": n_scenes,
-         "by": args.by, "against": list(ref), "rows": rows}, indent=2
+         "by": args.by, "mode": args.mode, "against": list(ref), "rows": rows}, indent=2
     ).encode())  # fmt: skip
     print("\n".join(lines))
 

@@ -70,6 +70,23 @@ def test_sample_draws_labelled_pixels_and_groups_them_by_terrain(two_sets) -> No
     assert np.array_equal(again[1], lab) and np.array_equal(again[3], scene_of)
 
 
+def test_sample_reads_the_labels_of_the_mode_asked(two_sets) -> None:
+    """``mode``: every drawn pixel is labelled in that mode and carries the frame's label of
+    that mode, not the datasets' own (slope & roughness), which labels differently."""
+    a, _ = two_sets
+    mod = _module()
+    frames, lab, _, _ = mod._sample([str(a)], pixels=50, mode="roughness_only")
+    ds = Dataset(a)
+    want = []
+    for i, (_, idx) in enumerate(frames):
+        rough = ds[i].labels["roughness_only"].ravel()
+        assert not np.any(rough[idx] == IGNORE_LABEL)
+        want.append(rough[idx])
+    assert np.array_equal(lab, np.concatenate(want))
+    own = mod._sample([str(a)], pixels=50)[1]
+    assert own.size == lab.size and not np.array_equal(own, lab)
+
+
 def test_pairs_table_zero_against_itself_and_the_settings_it_ran(two_sets, tmp_path) -> None:
     a, b = two_sets
     out = tmp_path / "pairs.md"

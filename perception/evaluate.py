@@ -240,6 +240,46 @@ def _by_gsd(
     return rows
 
 
+# the cause of a sampled pixel's label, where the slope & roughness labels are scored and the
+# frame also holds its roughness-only labels: safe, unsafe by roughness, unsafe by slope alone
+SAFE, ROUGH, SLOPE_ONLY, UNKNOWN = 0, 1, 2, -1
+CAUSES: tuple[tuple[str, int], ...] = (("roughness", ROUGH), ("slope_only", SLOPE_ONLY))
+
+
+def label_causes(label: np.ndarray, rough: np.ndarray) -> np.ndarray:
+    """Each pixel's cause (:data:`SAFE`, :data:`ROUGH`, :data:`SLOPE_ONLY`, or :data:`UNKNOWN`
+    where either label is ignored) from its slope & roughness ``label`` and its roughness-only
+    label ``rough``: unsafe by roughness where the roughness-only label is unsafe, unsafe by
+    slope alone where only the slope & roughness label is."""
+    cause = np.full(label.shape, UNKNOWN, np.int8)
+    known = (label != IGNORE_LABEL) & (rough != IGNORE_LABEL)
+    cause[known & (label == 1)] = SAFE
+    cause[known & (label == 0) & (rough == 0)] = ROUGH
+    cause[known & (label == 0) & (rough == 1)] = SLOPE_ONLY
+    return cause
+
+
+def _by_cause(p: np.ndarray, cause: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per cause of the label, on the sampled pixels: its ``share`` of the pixels, ``mean_p``
+    (mean P(safe)) and, for the two unsafe causes, ``auroc`` of P against the safe pixels."""
+    n = max(int(cause.size), 1)
+    safe = cause == SAFE
+    out = {"safe": {"share": float(safe.sum() / n), "mean_p": _mean(p[safe])}}
+    for name, code in CAUSES:
+        m = cause == code
+        sel = safe | m
+        out[name] = {
+            "share": float(m.sum() / n),
+            "mean_p": _mean(p[m]),
+            "auroc": auroc(p[sel], safe[sel].astype(np.uint8)),
+        }
+    return out
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(x.mean(dtype=np.float64)) if x.size else math.nan
+
+
 def evaluate(
     model: BICNet,
     dataset: str | os.PathLike[str],
@@ -278,6 +318,10 @@ def evaluate(
     ``auroc`` and ``ceiling_1_8_auroc``, ``ceiling_1_8_accuracy``, ``ceiling_1_4_auroc``,
     ``ceiling_1_4_accuracy``, all on the sampled pixels. Each per-image row has ``auroc``
     over all its labelled pixels (NaN unless it has both classes).
+
+    Where the slope & roughness labels are scored and every frame holds its roughness-only
+    labels too, ``extra["by_cause"]`` splits the sampled pixels by what made them unsafe
+    (:func:`label_causes`, :func:`_by_cause`): ``safe``, ``roughness`` and ``slope_only``.
     """
     if not math.isfinite(threshold) or not 0.0 <= threshold <= LN2 + 1e-6:
         raise ValueError(f"threshold must be an entropy in [0, ln 2] nats, got {threshold}")
@@ -292,6 +336,7 @@ def evaluate(
     rng = np.random.default_rng(seed)
     per_frame_budget = max(1, max_pixels_extra // n)
     samp_p, samp_e, samp_l, samp_k = [], [], [], []
+    samp_cause: list[np.ndarray] | None = [] if mode == "slope_roughness" else None
     samp_c: dict[str, list[np.ndarray]] = {key: [] for key, _ in CEILINGS}
     ceil_totals = {key: SafetyCounts() for key, _ in CEILINGS}
     for k in tqdm(range(n), desc=f"evaluate {ds.root.name}", unit="frame", disable=not progress):
@@ -333,6 +378,12 @@ def evaluate(
             samp_e.append(res.entropy.ravel()[take])
             samp_l.append(label.ravel()[take])
             samp_k.append(np.full(take.size, k, np.int64))
+            if samp_cause is not None:
+                rough = f.labels.get("roughness_only")
+                if rough is None:  # a frame without them: no split for this dataset
+                    samp_cause = None
+                else:
+                    samp_cause.append(label_causes(label, rough).ravel()[take])
             for key, c in ceil.items():
                 samp_c[key].append(c.ravel()[take])
         if k in keep:
@@ -380,6 +431,8 @@ def evaluate(
             "pixels": int(p.size),
             "ceiling": ceiling,
         }
+        if samp_cause:
+            extra["by_cause"] = _by_cause(p, np.concatenate(samp_cause))
         gsd = np.array([r["gsd_m"] for r in rows], float)
         by_gsd = _by_gsd(gsd, int(gsd_bins), frame, p, lab, ceil_s)
     return Evaluation(
@@ -487,6 +540,23 @@ def skill_markdown(results: dict[str, Evaluation]) -> str:
         scores.append((f"constant (safe prior {_num(prior)})", 0.5, const_acc, prior))
         for label, a, acc, area in scores:
             lines.append(f"| {name} | {label} | {_num(a)} | {_pct(acc)} | {_num(area)} |")
+    caused = {k: ev.extra["by_cause"] for k, ev in done.items() if "by_cause" in ev.extra}
+    if caused:
+        lines += [
+            "",
+            "By what made a pixel unsafe (sampled pixels; roughness: the roughness-only label is "
+            "unsafe too; slope alone: only the slope & roughness label is), with the AUROC of "
+            "P(safe) between those pixels and the safe ones:",
+            "",
+            "| experiment | pixels | share % | mean P(safe) | AUROC against the safe pixels |",
+            "|---|---|---|---|---|",
+        ]
+        for name, c in caused.items():
+            for key, label in (("safe", "safe"), ("roughness", "unsafe by roughness"),
+                               ("slope_only", "unsafe by slope alone")):  # fmt: skip
+                a = _num(c[key]["auroc"]) if "auroc" in c[key] else ""
+                lines.append(f"| {name} | {label} | {_pct(c[key]['share'])} | "
+                             f"{_num(c[key]['mean_p'])} | {a} |")  # fmt: skip
     lines += [
         "",
         "Per GSD bin (quantile bins of the frames' GSD, sampled pixels; bins are "

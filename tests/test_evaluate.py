@@ -155,6 +155,43 @@ def test_segmentation_skill_against_independent_computations(data: Path, model: 
             assert same(r[f"ceiling_1_{g}_accuracy"], float(np.mean((cb > 0.5) == (yb == 1))))
 
 
+def test_by_cause_splits_the_unsafe_pixels_by_their_roughness_only_label(
+    data: Path, model: BICNet, tmp_path: Path
+) -> None:
+    """With every labelled pixel sampled, the split is the frames' two labels counted here:
+    shares, mean P(safe) and Mann-Whitney AUROC of each unsafe cause against the safe pixels;
+    the report prints it, and a roughness-only evaluation has no split."""
+    ds = Dataset(data)
+    size = sum(f.label.size for f in ds)
+    ev = evaluate(model, data, threshold=0.6, samples=2, seed=5, progress=False,
+                  max_pixels_extra=size)  # fmt: skip
+    probs, causes = [], []
+    for k, f in enumerate(ds):
+        sr, ro = f.labels["slope_roughness"], f.labels["roughness_only"]
+        keep = sr != 255
+        assert np.all(ro[keep] != 255)  # the two modes label the same pixels
+        prob = mc_predict(model, f.image, samples=2, seed=5 + k).prob_safe
+        cause = np.where(sr == 1, "safe", np.where(ro == 0, "roughness", "slope_only"))
+        probs.append(prob[keep])
+        causes.append(cause[keep])
+    p, c = np.concatenate(probs), np.concatenate(causes)
+    got = ev.extra["by_cause"]
+    assert set(got) == {"safe", "roughness", "slope_only"}
+    assert sum(v["share"] for v in got.values()) == pytest.approx(1.0)
+    assert 0 < (c == "slope_only").sum() and 0 < (c == "roughness").sum()
+    for key in ("safe", "roughness", "slope_only"):
+        assert same(got[key]["share"], float(np.mean(c == key))), key
+        assert same(got[key]["mean_p"], float(p[c == key].astype(np.float64).mean())), key
+    for key in ("roughness", "slope_only"):
+        sel = (c == "safe") | (c == key)
+        assert same(got[key]["auroc"], mw_auroc(p[sel], (c[sel] == "safe").astype(np.uint8)))
+    md = write_report({"sandpiper/slope_roughness": ev}, tmp_path, name="x")["md"].read_text()
+    assert "| sandpiper/slope_roughness | unsafe by slope alone | " in md
+    assert f"{got['slope_only']['auroc']:.3f} |" in md
+    ro = evaluate(model, data, threshold=0.6, samples=2, mode="roughness_only", progress=False)
+    assert "by_cause" not in ro.extra
+
+
 def test_gsd_bins_are_quantiles_of_the_frames() -> None:
     gsd = np.array([0.3, 0.1, math.nan, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8])
     edges, idx = _gsd_bins(gsd, 4)

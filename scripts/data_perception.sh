@@ -17,6 +17,9 @@
 # MODE=roughness_only trains on the roughness-only labels (experiment 1's second row; the
 # datasets are the same, each frame holds both modes' labels), into OUT ..._rough; best.pt is
 # then chosen by validation AUROC on the roughness-only labels, and SANDPIPER=1 reads them.
+# SEED=S trains with another seed (initialisation, data order, augmentation, MC masks; default
+# 0, the seed of every run before), into OUT ..._seed$S: the same frames and schedule, so two
+# seeds differ by what a training seed moves, and may be pooled.
 #
 # Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
 # epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
@@ -33,6 +36,7 @@ VAL=${VAL:-runs/data_ocams}
 LENGTH=${LENGTH:-1}
 HEAD=${HEAD:-hires}
 MODE=${MODE:-slope_roughness}
+SEED=${SEED:-0}
 suffix=""
 [ "$LENGTH" != 1 ] && suffix="_len$LENGTH"
 head_env=""  # in the shipped provenance: the hires head's reads as it always did
@@ -41,13 +45,21 @@ case "$HEAD" in
     official) suffix="${suffix}_official" head_env=" HEAD=official" ;;
     *) echo "HEAD must be hires or official, got HEAD=$HEAD" >&2; exit 2 ;;
 esac
-mode_args=()
+train_args=()
 case "$MODE" in
     slope_roughness) ;;
     roughness_only) suffix="${suffix}_rough" head_env="$head_env MODE=roughness_only"
-        mode_args=(--label-mode roughness_only) ;;
+        train_args=(--label-mode roughness_only) ;;
     *) echo "MODE must be slope_roughness or roughness_only, got MODE=$MODE" >&2; exit 2 ;;
 esac
+if ! [[ "$SEED" =~ ^[0-9]+$ ]]; then
+    echo "SEED must be a non-negative integer, got SEED=$SEED" >&2
+    exit 2
+fi
+if [ "$SEED" != 0 ]; then
+    suffix="${suffix}_seed$SEED" head_env="$head_env SEED=$SEED"
+    train_args+=(--seed "$SEED")
+fi
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}
 frames=$((240 * FACTOR))
@@ -64,7 +76,7 @@ for site in nightingale kingfisher osprey; do
         --look ocams --workers "$WORKERS"
 done
 VAL="$VAL" BIN="$BIN" bash scripts/train_nko.sh "$DATA" "$OUT" --lr 3e-3 --epochs "$epochs" \
-    --head "$HEAD" "${mode_args[@]}"
+    --head "$HEAD" "${train_args[@]}"
 if [ -n "${STOP_AFTER:-}" ]; then  # a sitting: run again without STOP_AFTER to finish
     exit 0
 fi

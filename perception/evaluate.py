@@ -548,7 +548,8 @@ def skill_markdown(results: dict[str, Evaluation]) -> str:
             "unsafe too; slope alone: only the slope & roughness label is), with the AUROC of "
             "P(safe) between those pixels and the safe ones:",
             "",
-            "| experiment | pixels | share % | mean P(safe) | AUROC against the safe pixels |",
+            "| experiment | label | share of pixels % | mean P(safe) | AUROC against the safe "
+            "pixels |",
             "|---|---|---|---|---|",
         ]
         for name, c in caused.items():

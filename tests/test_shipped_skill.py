@@ -29,12 +29,19 @@ OFFICIAL_SKILL_AUROC = 0.74
 
 def _render(root: Path, look: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """(image, label) of 3 fresh frames a site of SITES in ``look``."""
+    return [(img, lab["slope_roughness"]) for img, lab in _render_modes(root, look)]
+
+
+def _render_modes(root: Path, look: str) -> list[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """(image, label of each hazard mode) of 3 fresh frames a site of SITES in ``look``."""
     out = []
     for site in SITES:
         d = generate_dataset(root / site, site=site, frames=3, seed=41, size=256, look=look,
                              progress=False)  # fmt: skip
         ds = Dataset(d)
-        out += [ds.image_and_label(k) for k in range(len(ds))]
+        for k in range(len(ds)):
+            labels = {m: ds.image_and_label(k, m)[1] for m in ("slope_roughness", "roughness_only")}
+            out.append((ds.image_and_label(k)[0], labels))
     return out
 
 
@@ -98,8 +105,13 @@ INFERENCE = {OCAMS.name: (8, 1), "bicnet_ocams_x4_len2.pt": (4, 2)}  # (views, s
 
 
 @pytest.fixture(scope="module")
-def ocams_frames(tmp_path_factory) -> list[tuple[np.ndarray, np.ndarray]]:
-    return _render(tmp_path_factory.mktemp("skill_ocams"), "ocams")
+def ocams_modes(tmp_path_factory) -> list[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    return _render_modes(tmp_path_factory.mktemp("skill_ocams"), "ocams")
+
+
+@pytest.fixture(scope="module")
+def ocams_frames(ocams_modes) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [(img, lab["slope_roughness"]) for img, lab in ocams_modes]
 
 
 @pytest.mark.parametrize("path", OCAMS_CANDIDATES, ids=lambda p: p.stem)
@@ -117,4 +129,28 @@ def test_ocams_candidate_has_skill_on_its_look(ocams_frames, frames, path: Path)
 def test_a_random_bicnet_fails_the_bar_on_ocams_frames(ocams_frames, seed: int) -> None:
     torch.manual_seed(seed)
     got = _auroc(BICNet(dropout=0.1, head="hires"), ocams_frames)
+    assert got < SKILL_AUROC, got
+
+
+# Experiment 1's roughness-only model of the same regime (MODE=roughness_only of
+# scripts/data_perception.sh, bicnet_ocams_x4_len2_rough.pt): on the roughness-only labels of
+# these frames 0.898 (four random initialisations 0.47-0.62); held to the default's bar there,
+# and a random initialisation fails it on the same labels.
+ROUGH = WEIGHTS / "bicnet_ocams_x4_len2_rough.pt"
+
+
+def test_roughness_only_model_has_skill_on_its_labels(ocams_modes) -> None:
+    model, meta = load_checkpoint(ROUGH)
+    assert model.head == "hires" and meta["looks"] == ["ocams"]
+    assert (model.views, model.shifts) == (4, 2)
+    assert (meta["config"] or {}).get("label_mode") == "roughness_only"
+    got = _auroc(model, [(img, lab["roughness_only"]) for img, lab in ocams_modes])
+    assert got >= SKILL_AUROC, (got, meta.get("provenance"))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_random_bicnet_fails_the_bar_on_roughness_only_labels(ocams_modes, seed: int) -> None:
+    torch.manual_seed(seed)
+    got = _auroc(BICNet(dropout=0.1, head="hires"),
+                 [(img, lab["roughness_only"]) for img, lab in ocams_modes])  # fmt: skip
     assert got < SKILL_AUROC, got

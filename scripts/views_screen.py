@@ -101,13 +101,13 @@ def main() -> None:
             "gain_lo": lo,
             "gain_hi": hi,
         })  # fmt: skip
+    mode_arg = f" --mode {args.mode}" if args.mode else ""
     lines = [
         f"# Dihedral views and grid phases: `{args.checkpoint}`",
         "",
         f"`python scripts/views_screen.py --checkpoint {args.checkpoint} "
         f"--val {' '.join(args.val)} --combos {' '.join(_name(c) for c in combos)} "
-        f"--against {_name(ref)} --by {args.by}"
-        + (f" --mode {args.mode}`" if args.mode else "`"),
+        f"--against {_name(ref)} --by {args.by}{mode_arg}`",
         "",
         f"{k} frames ({n_scenes} scenes), T = 8 MC passes unless a row says otherwise, "
         f"{args.pixels} labelled pixels a frame, pooled; gain against {ref[0]} view(s) at "

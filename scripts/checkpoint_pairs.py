@@ -20,6 +20,9 @@ checkpoint draws ``T / n`` of the MC passes (frame ``j``'s masks seeded with ``j
 checkpoint) and their P(safe) is averaged, the MC mean of a dropout ensemble spread over the
 members.
 
+``--views`` and ``--shifts`` set the inference of every checkpoint (default one view at one
+phase, whatever the checkpoints record).
+
 About 20 s per checkpoint and 32 frames on 2 cores at 256 px (T = 8, one view).
 """
 
@@ -96,6 +99,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_args(ap, pixels=4000)
     ap.add_argument("--views", type=int, default=1, help="dihedral views (perception.mc)")
+    ap.add_argument("--shifts", type=int, default=1, help="grid phases (perception.mc)")
     ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
     ap.add_argument("--by", choices=("frame", "scene"), default="frame",
                     help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
@@ -119,14 +123,14 @@ def main() -> None:
         k = len(frames)
         probs = []
         for c, model in zip(args.checkpoints, models, strict=True):
-            probs.append(
-                predict(model, frames, args.samples, args.views, f"{name}: {Path(c).name}")
-            )
+            desc = f"{name}: {Path(c).name}"
+            probs.append(predict(model, frames, args.samples, args.views, desc, args.shifts))
         names = list(args.checkpoints)
         if args.ensemble:
             names.append(f"ensemble of the {n}, T = {args.samples // n} each")
             probs.append(np.mean([
-                predict(model, frames, args.samples // n, args.views, f"{name}: member {i + 1}")
+                predict(model, frames, args.samples // n, args.views, f"{name}: member {i + 1}",
+                        shifts=args.shifts)
                 for i, model in enumerate(models)
             ], axis=0))  # fmt: skip
         base = auroc(probs[0], lab)
@@ -149,13 +153,14 @@ def main() -> None:
         + f" --views {args.views}"
         + "".join(
             f" --{k} {getattr(args, k)}"
-            for k in ("samples", "pixels", "boot", "by")
+            for k in ("shifts", "samples", "pixels", "boot", "by")
             if getattr(args, k) != ap.get_default(k)
         )  # the settings that were changed
         + (" --ensemble" if args.ensemble else "")
         + "`",
         "",
-        f"T = {args.samples} MC passes, {args.views} view(s), {args.pixels} labelled pixels a "
+        f"T = {args.samples} MC passes, {args.views} view(s) x {args.shifts} grid phase(s), "
+        f"{args.pixels} labelled pixels a "
         f"frame, pooled; differences against the first checkpoint with a 95 % bootstrap "
         f"interval over {args.by}s ({args.boot} resamples, paired).",
         "",
@@ -172,7 +177,7 @@ def main() -> None:
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
         {"checkpoints": args.checkpoints, "sets": dict(sets), "views": args.views,
-         "ensemble": args.ensemble, "rows": rows},
+         "shifts": args.shifts, "ensemble": args.ensemble, "rows": rows},
         indent=2,
     ).encode())  # fmt: skip
     print("\n".join(lines))

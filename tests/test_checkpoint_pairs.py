@@ -145,6 +145,33 @@ def test_pairs_auroc_is_the_pooled_auroc_of_the_mc_mean(two_sets, tmp_path) -> N
         assert row["auroc"] == pytest.approx(_pair_count_auroc(p, lab), abs=1e-9)
 
 
+def test_views_and_shifts_are_the_inference_of_every_row(two_sets, tmp_path) -> None:
+    """``--views 2 --shifts 2``: each row is the pair-count AUROC of mc_predict at 2 views x 2
+    phases, called here; the table and its JSON say so."""
+    from perception.condition import model_input
+    from perception.mc import mc_predict
+    from perception.train import load_checkpoint
+
+    a, _ = two_sets
+    out = tmp_path / "vs.md"
+    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(OFFICIAL), str(DEFAULT),
+                    "--set", f"a={a}", "--out", str(out), "--samples", "4", "--pixels", "60",
+                    "--views", "2", "--shifts", "2"], check=True, capture_output=True,
+                   cwd=ROOT)  # fmt: skip
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert (doc["views"], doc["shifts"]) == (2, 2)
+    assert "--views 2 --shifts 2" in out.read_text()
+    frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
+    for row, path in zip(doc["rows"], (OFFICIAL, DEFAULT), strict=True):
+        model = load_checkpoint(path)[0]
+        p = np.concatenate([
+            mc_predict(model, model_input(model, f.image, f.metadata), 4, seed=j, views=2,
+                       shifts=2).prob_safe.ravel()[idx]
+            for j, (f, idx) in enumerate(frames)
+        ])  # fmt: skip
+        assert row["auroc"] == pytest.approx(_pair_count_auroc(p, lab), abs=1e-9)
+
+
 def test_ensemble_row_averages_each_member_at_its_share_of_the_passes(two_sets, tmp_path) -> None:
     """``--ensemble``: the last row is the pair-count AUROC of the members' MC means averaged,
     each member predicted here at T / n passes (frame k's masks seeded with k), and a T that

@@ -441,7 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="NAMES",
         help="comma-separated per-frame scalars fed as input planes after the image "
-        "(gsd: the frame's metres per pixel; perception.condition)",
+        "(gsd: the frame's metres per pixel; sun, up: the sun and gravity directions in the "
+        "camera frame, three planes each; perception.condition)",
     )
     p.add_argument(
         "--aux-depth",

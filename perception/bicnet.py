@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from perception.condition import check_condition
+from perception.condition import check_condition, plane_count
 
 __all__ = [
     "BICNet",
@@ -269,7 +269,7 @@ class BICNet(nn.Module):
         branch (after its dropout site) by a learned upsampling, so the logits live on the 1/4
         grid; the same 7 dropout sites, MC dropout unchanged.
         ``condition``: the names of the per-frame scalars that fill the last
-        ``len(condition)`` input channels as constant planes (:mod:`perception.condition`);
+        ``plane_count(condition)`` input channels as constant planes (:mod:`perception.condition`);
         recorded so that every user of a checkpoint knows what to pass.
         ``aux_depth``: a 1x1 head on the last features before the classifier predicts the
         frame's geometry (:mod:`perception.depth_target`) as a fourth training-mode output;
@@ -290,9 +290,9 @@ class BICNet(nn.Module):
         if num_classes < 1 or in_channels < 1:
             raise ValueError("num_classes and in_channels must be positive")
         condition = check_condition(condition)
-        if len(condition) >= in_channels:
-            raise ValueError(f"{len(condition)} condition plane(s) {condition!r} leave no image "
-                             f"channel among in_channels={in_channels}")  # fmt: skip
+        if plane_count(condition) >= in_channels:
+            raise ValueError(f"{plane_count(condition)} condition plane(s) {condition!r} leave "
+                             f"no image channel among in_channels={in_channels}")  # fmt: skip
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
         self.num_classes = num_classes

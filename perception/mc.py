@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from perception.bicnet import SHIFTS, BICNet, check_shifts, check_views, fold_batchnorm, mc_dropout
+from perception.condition import direction_pairs, plane_count, spatial_matrix
 
 __all__ = [
     "DIHEDRAL",
@@ -276,13 +277,39 @@ def _unshift(x: Tensor, dy: int, dx: int) -> Tensor:
 Transform = tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]
 
 
+def _directed(model: BICNet, fwd: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """``fwd``, followed for a model conditioned on directions (``sun``, ``up``) by turning
+    their constant planes' in-image components as ``fwd`` turns the image."""
+    names = tuple(getattr(model, "condition", ()) or ())
+    pairs = direction_pairs(names)
+    mat = spatial_matrix(fwd) if pairs else np.eye(2)
+    if np.array_equal(mat, np.eye(2)):
+        return fwd
+    base = model.in_channels - plane_count(names)
+    m = torch.as_tensor(mat, dtype=torch.float32)
+
+    def turned_fwd(x: Tensor) -> Tensor:
+        y = fwd(x).clone()
+        for ix, iy in pairs:
+            cx, cy = base + ix, base + iy
+            xy = torch.stack([y[:, cx, 0, 0], y[:, cy, 0, 0]], -1) * 2.0 - 1.0
+            new = (xy @ m.to(xy).T + 1.0) / 2.0
+            y[:, cx] = new[:, 0, None, None]
+            y[:, cy] = new[:, 1, None, None]
+        return y
+
+    return turned_fwd
+
+
 def _transforms(model: BICNet, views: int, shifts: int) -> list[Transform]:
     """(forward, inverse) of the ``views * shifts`` transforms, view-major within each phase:
-    transform ``p * V + v`` shifts the image by phase ``p`` and then applies symmetry ``v``."""
+    transform ``p * V + v`` shifts the image by phase ``p`` and then applies symmetry ``v``
+    (turning the planes of direction conditions with it, :func:`_directed`)."""
     half = model.grid_stride // 2
+    fwds = [(_directed(model, fwd), inv) for _, fwd, inv in DIHEDRAL[:views]]
     return [(lambda x, f=fwd, a=py * half, b=px * half: f(_shift(x, a, b)),
              lambda o, g=inv, a=py * half, b=px * half: _unshift(g(o), a, b))
-            for py, px in SHIFT_PHASES[:shifts] for _, fwd, inv in DIHEDRAL[:views]]  # fmt: skip
+            for py, px in SHIFT_PHASES[:shifts] for fwd, inv in fwds]  # fmt: skip
 
 
 def _plan(

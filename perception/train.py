@@ -50,7 +50,15 @@ from perception.bicnet import (
     cascade_loss,
     check_high_depth,
 )
-from perception.condition import check_condition, condition_values, conditioned
+from perception.condition import (
+    check_condition,
+    condition_values,
+    conditioned,
+    direction_pairs,
+    plane_count,
+    spatial_matrix,
+    turned,
+)
 from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
 from perception.distill import distill_loss, teacher_probabilities
@@ -62,6 +70,7 @@ __all__ = [
     "InitReport",
     "TrainConfig",
     "augment_batch",
+    "augment_conditioned",
     "augment_with_targets",
     "checkpoint_meta",
     "dataset_looks",
@@ -301,10 +310,46 @@ def augment_with_targets(
     jitter; the draws from ``gen`` are the same with and without them, so adding a target
     changes nothing else in a run. Returns ``(images, labels, targets or None)``.
     """
-    out_i, out_l, out_t = [], [], []
+    i, lab, t, _ = _augment(images, labels, targets, gen, crop_size=crop_size,
+                            brightness=brightness, gamma=gamma, geometric=geometric)  # fmt: skip
+    return i, lab, t
+
+
+def augment_conditioned(
+    images: Tensor,
+    labels: Tensor,
+    targets: Tensor | None,
+    values: Tensor,
+    names: Sequence[str],
+    gen: torch.Generator,
+    **kwargs: Any,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+    """:func:`augment_with_targets` (the same draws from ``gen``) that also turns the in-image
+    components of the direction conditions among ``names`` in the encoded (N, k) ``values`` by
+    each image's flips and turn (:func:`perception.condition.turned`). Returns ``(images,
+    labels, targets or None, values)``."""
+    i, lab, t, mats = _augment(images, labels, targets, gen, **kwargs)
+    return i, lab, t, turned(values, names, np.stack(mats))
+
+
+def _augment(
+    images: Tensor,
+    labels: Tensor,
+    targets: Tensor | None,
+    gen: torch.Generator,
+    *,
+    crop_size: int | None = None,
+    brightness: float = 0.2,
+    gamma: float = 0.25,
+    geometric: bool = True,
+) -> tuple[Tensor, Tensor, Tensor | None, list[np.ndarray]]:
+    """The augmentation itself; also each image's 2 x 2 direction matrix (its flips and turn,
+    :func:`perception.condition.spatial_matrix`)."""
+    out_i, out_l, out_t, mats = [], [], [], []
     for n, (img, lab) in enumerate(zip(images, labels, strict=True)):
         parts = [img, lab] if targets is None else [img, lab, targets[n]]  # moved together
         h, w = img.shape[-2:]
+        mat = np.eye(2)
         if crop_size is not None:
             if crop_size > h or crop_size > w:
                 raise ValueError(f"crop_size {crop_size} exceeds the image size {h}x{w}")
@@ -321,12 +366,16 @@ def augment_with_targets(
             k = k if square else 2 * (k % 2)
             if k:
                 parts = [torch.rot90(p, k, (-2, -1)) for p in parts]
+            if dims or k:
+                mat = spatial_matrix(lambda x, d=dims, q=k: torch.rot90(x.flip(d), q, (-2, -1)))
             factor = _uniform(gen, 1.0 - brightness, 1.0 + brightness)
             g = math.exp(_uniform(gen, -gamma, gamma))
             parts[0] = (parts[0].clamp(0.0, 1.0) ** g * factor).clamp(0.0, 1.0)
         for out, part in zip((out_i, out_l, out_t), parts, strict=False):
             out.append(part.contiguous())
-    return torch.stack(out_i), torch.stack(out_l), (torch.stack(out_t) if out_t else None)
+        mats.append(mat)
+    targets_out = torch.stack(out_t) if out_t else None
+    return torch.stack(out_i), torch.stack(out_l), targets_out, mats
 
 
 # --------------------------------------------------------------------------- datasets
@@ -398,10 +447,10 @@ def _manifest_hashes(datasets: Sequence[Dataset]) -> dict[str, str]:
 
 
 def frame_conditions(ds: Dataset, names: Sequence[str]) -> np.ndarray:
-    """(len(ds), len(names)) encoded condition values of every frame of ``ds``, read from its
-    manifest's frame list (or each frame's JSON where the manifest lacks one)."""
+    """(len(ds), plane_count(names)) encoded condition values of every frame of ``ds``, read
+    from its manifest's frame list (or each frame's JSON where the manifest lacks one)."""
     names = check_condition(names)
-    rows = np.zeros((len(ds), len(names)), np.float32)
+    rows = np.zeros((len(ds), plane_count(names)), np.float32)
     if not names:
         return rows
     for k in range(len(ds)):
@@ -874,7 +923,7 @@ def _train(
     batch = min(cfg.batch_size, n_train)
     steps = n_train // batch
     torch.manual_seed(_seed(cfg.seed, 0, _STREAM_INIT))
-    channels = 1 + len(cfg.condition)
+    channels = 1 + plane_count(cfg.condition)
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
                    condition=cfg.condition, aux_depth=cfg.aux_depth > 0,
                    high_depth=cfg.high_depth)  # fmt: skip
@@ -945,10 +994,14 @@ def _train(
             )
             for parts in bar:
                 img, lab, cond, tgt = _split(parts)
-                img, lab, tgt = augment_with_targets(
-                    img, lab, tgt, aug, crop_size=cfg.crop_size, brightness=cfg.brightness,
-                    gamma=cfg.gamma, geometric=cfg.augment,
-                )  # fmt: skip
+                jitter = dict(crop_size=cfg.crop_size, brightness=cfg.brightness,
+                              gamma=cfg.gamma, geometric=cfg.augment)  # fmt: skip
+                if cond is not None and direction_pairs(cfg.condition):  # turned with the image
+                    img, lab, tgt, cond = augment_conditioned(
+                        img, lab, tgt, cond, cfg.condition, aug, **jitter
+                    )
+                else:
+                    img, lab, tgt = augment_with_targets(img, lab, tgt, aug, **jitter)
                 if cond is not None:  # constant planes: after the photometric jitter
                     img = conditioned(img, cond)
                 img, lab = img.to(dev, non_blocking=True), lab.to(dev, non_blocking=True)

@@ -20,6 +20,9 @@
 # SEED=S trains with another seed (initialisation, data order, augmentation, MC masks; default
 # 0, the seed of every run before), into OUT ..._seed$S: the same frames and schedule, so two
 # seeds differ by what a training seed moves, and may be pooled.
+# CONDITION=NAMES (comma-separated, e.g. sun,up) feeds those per-frame values as input planes
+# (perception.condition: the sun and gravity directions in the camera frame), into OUT
+# ..._cond_<names joined by _>; everything else as the unconditioned run.
 #
 # Resumable (generate and train both resume); STOP_AFTER=N ends a sitting after N more
 # epochs. On this 2-core CPU at FACTOR=4: 22 min of rendering (2,880 frames) and 72 min of
@@ -59,6 +62,16 @@ fi
 if [ "$SEED" != 0 ]; then
     suffix="${suffix}_seed$SEED" head_env="$head_env SEED=$SEED"
     train_args+=(--seed "$SEED")
+fi
+CONDITION=${CONDITION:-}
+if [ -n "$CONDITION" ]; then
+    if ! [[ "$CONDITION" =~ ^[a-z]+(,[a-z]+)*$ ]]; then
+        echo "CONDITION must be comma-separated condition names (e.g. sun,up), got" \
+            "CONDITION=$CONDITION" >&2
+        exit 2
+    fi
+    suffix="${suffix}_cond_${CONDITION//,/_}" head_env="$head_env CONDITION=$CONDITION"
+    train_args+=(--condition "$CONDITION")
 fi
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}

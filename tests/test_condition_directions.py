@@ -180,3 +180,31 @@ def test_direction_conditioned_training_and_evaluation(tiny_train_val, tmp_path)
     ev = evaluate(model, data["val"], threshold=meta["entropy_threshold"], samples=2,
                   examples=0, progress=False)  # fmt: skip
     assert 0.0 <= ev.pooled["without"]["accuracy"] <= 1.0
+
+
+def test_the_env_and_the_store_pass_the_views_pose_and_sun() -> None:
+    from hd_gym.camera import get_camera, place_camera
+    from hd_gym.envs.live import make_view
+    from hd_gym.envs.precompute import _perceive
+    from hd_gym.render import make_renderer
+    from hd_gym.scene import Scene, Sun
+
+    torch.manual_seed(2)
+    names = ("sun", "up")
+    model = BICNet(in_channels=7, dropout=0.1, head="hires", condition=names).eval()
+    scene = Scene.from_site("osprey", 1, extent_m=12.8, resolution_m=0.05)
+    sun = Sun(40.0, 90.0)
+    view = make_view(scene, level=0, center_xy=np.zeros(2), gsd_m=0.1, size=64,
+                     camera="samcam", sun=sun, renderer=make_renderer("pyrender"),
+                     model=model, mc_samples=2, hazard_mode="slope_roughness", seed=3)  # fmt: skip
+    z, _ = scene.surface_at(np.zeros(1), np.zeros(1))
+    pose = place_camera(get_camera("samcam", 64), np.array([0.0, 0.0, float(z[0])]),
+                        gsd_m=0.1, viewing_angle_deg=0.0)  # fmt: skip
+    frame = {"pose": {"rotation": pose.rotation.tolist()}, "sun": sun.to_dict()}
+    planes = condition_values(names, frame)
+    ref = mc_predict(model, conditioned(view.image, planes), samples=2, seed=3)
+    np.testing.assert_allclose(view.prob_safe, ref.prob_safe, atol=1e-6)
+    got = _perceive(model, view.image, 2, 3, 64, 0.1, pose, sun).prob_safe
+    np.testing.assert_allclose(got, ref.prob_safe, atol=1e-6)
+    with pytest.raises(ValueError, match="pose"):  # a store without the attitude says so
+        _perceive(model, view.image, 2, 3, 64, 0.1)

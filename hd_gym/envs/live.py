@@ -68,7 +68,12 @@ def make_view(
     t0 = time.perf_counter()
     frame = renderer.render(scene, cam_model, pose, sun, seed=int(seed), modes=(hazard_mode,))
     t1 = time.perf_counter()
-    image = model_input(model, frame.image, {"gsd_m": float(gsd_m)})  # a GSD-conditioned model
+    meta = {
+        "gsd_m": float(gsd_m),
+        "pose": {"rotation": pose.rotation.tolist()},
+        "sun": sun.to_dict(),
+    }  # what a conditioned model reads (perception.condition)
+    image = model_input(model, frame.image, meta)
     mc = mc_predict(model, image, samples=int(mc_samples), seed=int(seed), device=device)
     t2 = time.perf_counter()
     points = np.asarray(frame.points, np.float32)

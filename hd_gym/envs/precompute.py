@@ -465,15 +465,19 @@ def _resources(cfg: ReplayConfig) -> tuple[Any, Any]:
 
 
 def _perceive(model: Any, image: np.ndarray, samples: int, seed: int, window: int,
-              gsd_m: float) -> Any:  # fmt: skip
+              gsd_m: float, pose: Any = None, sun: Any = None) -> Any:  # fmt: skip
     """BICNet MC dropout in view-sized tiles on PERCEPTION_THREADS torch threads (the caller's
-    count restored); ``gsd_m`` is the image's, for a model conditioned on it."""
+    count restored); ``gsd_m``, ``pose`` and ``sun`` are the image's, for a model conditioned
+    on them (every tile shares the frame's camera attitude and sun)."""
     import torch
 
     from perception.condition import model_input
     from perception.mc import mc_predict_tiled
 
-    image = model_input(model, image, {"gsd_m": float(gsd_m)})
+    meta: dict[str, Any] = {"gsd_m": float(gsd_m)}
+    if pose is not None and sun is not None:
+        meta.update(pose={"rotation": np.asarray(pose.rotation).tolist()}, sun=sun.to_dict())
+    image = model_input(model, image, meta)
 
     threads = torch.get_num_threads()
     torch.set_num_threads(PERCEPTION_THREADS)
@@ -517,7 +521,7 @@ def scene_bytes(cfg: ReplayConfig, draw: SceneDraw) -> tuple[str, bytes, bytes]:
         frame = renderer.render(scene, cam_m, pose, sun, seed=draw.level_seeds[k],
                                 modes=(cfg.hazard_mode,))  # fmt: skip
         mc = _perceive(model, frame.image, cfg.mc_samples, draw.level_seeds[k], cfg.image_size,
-                       float(gsd))  # fmt: skip
+                       float(gsd), pose, sun)  # fmt: skip
         arrays = lattice_arrays(cfg, frame.image, mc.prob_safe, mc.entropy, mc.mutual_info,
                                 frame.label(cfg.hazard_mode), frame.points, frame.depth,
                                 frame.shadow)  # fmt: skip

@@ -23,6 +23,11 @@ members.
 ``--views`` and ``--shifts`` set the inference of every checkpoint (default one view at one
 phase, whatever the checkpoints record).
 
+``--swap-condition`` adds, for every checkpoint conditioned on per-frame values
+(``perception.condition``), a row where frame ``j`` is given the values of another frame of
+its set (``(j + k // 2) mod k`` of its ``k``: in general another scene, pose and sun) with its
+own image: how much the network reads its planes. Equal to its own row if it ignores them.
+
 About 20 s per checkpoint and 32 frames on 2 cores at 256 px (T = 8, one view).
 """
 
@@ -85,12 +90,15 @@ def common_args(ap: argparse.ArgumentParser, pixels: int) -> None:
 
 
 def predict(model, frames: list, samples: int, views: int, desc: str,
-            shifts: int = 1) -> np.ndarray:  # fmt: skip
+            shifts: int = 1, swap: bool = False) -> np.ndarray:  # fmt: skip
     """MC-mean P(safe) at the sampled pixels of ``frames``, frame ``j``'s masks seeded with j,
-    with ``views`` and ``shifts`` as given (not the checkpoint's own)."""
+    with ``views`` and ``shifts`` as given (not the checkpoint's own). ``swap``: frame ``j``'s
+    condition planes are those of frame ``(j + k // 2) mod k``."""
+    k = len(frames)
     return np.concatenate([
-        mc_predict(model, model_input(model, f.image, f.metadata), samples, seed=j,
-                   views=views, shifts=shifts).prob_safe.ravel()[idx]
+        mc_predict(model, model_input(model, f.image, frames[(j + k // 2) % k][0].metadata
+                                      if swap else f.metadata),
+                   samples, seed=j, views=views, shifts=shifts).prob_safe.ravel()[idx]
         for j, (f, idx) in enumerate(tqdm(frames, desc=desc))
     ])  # fmt: skip
 
@@ -105,6 +113,11 @@ def main() -> None:
                     help="resample frames, or scenes (a terrain's frames together)")  # fmt: skip
     ap.add_argument("--ensemble", action="store_true",
                     help="add the checkpoints pooled, T / n passes each")  # fmt: skip
+    ap.add_argument(
+        "--swap-condition",
+        action="store_true",
+        help="add a row per conditioned checkpoint with another frame's planes",
+    )
     args = ap.parse_args()
     if len(args.checkpoints) < 2:
         raise SystemExit("--checkpoints: give at least two (the first is the reference)")
@@ -126,6 +139,13 @@ def main() -> None:
             desc = f"{name}: {Path(c).name}"
             probs.append(predict(model, frames, args.samples, args.views, desc, args.shifts))
         names = list(args.checkpoints)
+        if args.swap_condition:
+            for c, model in zip(args.checkpoints, models, strict=True):
+                if getattr(model, "condition", ()):
+                    names.append(f"{c}, another frame's {', '.join(model.condition)}")
+                    probs.append(predict(model, frames, args.samples, args.views,
+                                         f"{name}: {Path(c).name} swapped", args.shifts,
+                                         swap=True))  # fmt: skip
         if args.ensemble:
             names.append(f"ensemble of the {n}, T = {args.samples // n} each")
             probs.append(np.mean([
@@ -157,6 +177,7 @@ def main() -> None:
             if getattr(args, k) != ap.get_default(k)
         )  # the settings that were changed
         + (" --ensemble" if args.ensemble else "")
+        + (" --swap-condition" if args.swap_condition else "")
         + "`",
         "",
         f"T = {args.samples} MC passes, {args.views} view(s) x {args.shifts} grid phase(s), "
@@ -177,7 +198,8 @@ def main() -> None:
     write_atomic(out, ("\n".join(lines) + "\n").encode())
     write_atomic(out.with_suffix(".json"), json.dumps(
         {"checkpoints": args.checkpoints, "sets": dict(sets), "views": args.views,
-         "shifts": args.shifts, "ensemble": args.ensemble, "rows": rows},
+         "shifts": args.shifts, "ensemble": args.ensemble,
+         "swap_condition": args.swap_condition, "rows": rows},
         indent=2,
     ).encode())  # fmt: skip
     print("\n".join(lines))

@@ -208,3 +208,44 @@ def test_ensemble_row_averages_each_member_at_its_share_of_the_passes(two_sets, 
                           "--samples", "3", "--ensemble"], capture_output=True, text=True,
                          cwd=ROOT)  # fmt: skip
     assert bad.returncode != 0 and "multiple of the 2 checkpoints" in bad.stderr
+
+
+def test_swap_condition_row_gives_each_frame_another_frames_planes(two_sets, tmp_path) -> None:
+    """``--swap-condition``: a conditioned checkpoint gets one more row, the pair-count AUROC of
+    mc_predict with frame j's image and frame (j + k // 2) mod k's planes, called here; an
+    unconditioned checkpoint gets none."""
+    import torch
+
+    from perception.bicnet import BICNet
+    from perception.condition import model_input
+    from perception.mc import mc_predict
+    from perception.train import load_checkpoint
+
+    model, meta = load_checkpoint(DEFAULT)
+    torch.manual_seed(4)
+    cond = BICNet(in_channels=7, head=meta["arch"].get("head", "official"),
+                  condition=("sun", "up"), dropout=0.1).eval()  # fmt: skip
+    arch = {**meta["arch"], "in_channels": 7, "condition": ["sun", "up"]}
+    path = tmp_path / "cond.pt"
+    torch.save({**meta, "arch": arch, "model": cond.state_dict()}, path)
+    cond = load_checkpoint(path)[0]
+    a, _ = two_sets
+    out = tmp_path / "swap.md"
+    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(DEFAULT), str(path),
+                    "--set", f"a={a}", "--out", str(out), "--samples", "2", "--pixels", "60",
+                    "--swap-condition"], check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    doc = json.loads(out.with_suffix(".json").read_text())
+    rows = doc["rows"]
+    assert doc["swap_condition"] is True and len(rows) == 3
+    assert rows[2]["checkpoint"] == f"{path}, another frame's sun, up"
+    frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
+    k = len(frames)
+    own, swapped = (np.concatenate([
+        mc_predict(cond, model_input(cond, f.image, frames[(j + s) % k][0].metadata), 2,
+                   seed=j, views=1).prob_safe.ravel()[idx]
+        for j, (f, idx) in enumerate(frames)
+    ]) for s in (0, k // 2))  # fmt: skip
+    assert rows[1]["auroc"] == pytest.approx(_pair_count_auroc(own, lab), abs=1e-9)
+    assert rows[2]["auroc"] == pytest.approx(_pair_count_auroc(swapped, lab), abs=1e-9)
+    assert not np.allclose(own, swapped)  # the planes reach the network
+    assert "--swap-condition" in out.read_text().splitlines()[2]

@@ -259,20 +259,27 @@ def label_causes(label: np.ndarray, rough: np.ndarray) -> np.ndarray:
     return cause
 
 
-def _by_cause(p: np.ndarray, cause: np.ndarray) -> dict[str, dict[str, float]]:
+def _by_cause(
+    p: np.ndarray, cause: np.ndarray, ceilings: dict[str, np.ndarray] | None = None
+) -> dict[str, dict[str, float]]:
     """Per cause of the label, on the sampled pixels: its ``share`` of the pixels, ``mean_p``
-    (mean P(safe)) and, for the two unsafe causes, ``auroc`` of P against the safe pixels."""
+    (mean P(safe)) and, for the two unsafe causes, ``auroc`` of P against the safe pixels and
+    the same for each grid ceiling's score in ``ceilings`` (``{"1/8": ..., "1/4": ...}``, the
+    sampled pixels' :func:`perception.metrics.grid_ceiling`) as ``ceiling_1_8_auroc`` etc."""
     n = max(int(cause.size), 1)
     safe = cause == SAFE
     out = {"safe": {"share": float(safe.sum() / n), "mean_p": _mean(p[safe])}}
     for name, code in CAUSES:
         m = cause == code
         sel = safe | m
+        y = safe[sel].astype(np.uint8)
         out[name] = {
             "share": float(m.sum() / n),
             "mean_p": _mean(p[m]),
-            "auroc": auroc(p[sel], safe[sel].astype(np.uint8)),
+            "auroc": auroc(p[sel], y),
         }
+        for key, c in (ceilings or {}).items():
+            out[name][f"ceiling_{key.replace('/', '_')}_auroc"] = auroc(c[sel], y)
     return out
 
 
@@ -432,7 +439,7 @@ def evaluate(
             "ceiling": ceiling,
         }
         if samp_cause:
-            extra["by_cause"] = _by_cause(p, np.concatenate(samp_cause))
+            extra["by_cause"] = _by_cause(p, np.concatenate(samp_cause), ceil_s)
         gsd = np.array([r["gsd_m"] for r in rows], float)
         by_gsd = _by_gsd(gsd, int(gsd_bins), frame, p, lab, ceil_s)
     return Evaluation(
@@ -546,18 +553,20 @@ def skill_markdown(results: dict[str, Evaluation]) -> str:
             "",
             "By what made a pixel unsafe (sampled pixels; roughness: the roughness-only label is "
             "unsafe too; slope alone: only the slope & roughness label is), with the AUROC of "
-            "P(safe) between those pixels and the safe ones:",
+            "P(safe) between those pixels and the safe ones, and that of the grid ceilings "
+            "(the labels' block means on the 1/8 and 1/4 grids):",
             "",
             "| experiment | label | share of pixels % | mean P(safe) | AUROC against the safe "
-            "pixels |",
-            "|---|---|---|---|---|",
+            "pixels | ceiling 1/8 AUROC | ceiling 1/4 AUROC |",
+            "|---|---|---|---|---|---|---|",
         ]
         for name, c in caused.items():
             for key, label in (("safe", "safe"), ("roughness", "unsafe by roughness"),
                                ("slope_only", "unsafe by slope alone")):  # fmt: skip
-                a = _num(c[key]["auroc"]) if "auroc" in c[key] else ""
+                a, c8, c4 = (_num(c[key][f]) if f in c[key] else "" for f in
+                             ("auroc", "ceiling_1_8_auroc", "ceiling_1_4_auroc"))  # fmt: skip
                 lines.append(f"| {name} | {label} | {_pct(c[key]['share'])} | "
-                             f"{_num(c[key]['mean_p'])} | {a} |")  # fmt: skip
+                             f"{_num(c[key]['mean_p'])} | {a} | {c8} | {c4} |")  # fmt: skip
     lines += [
         "",
         "Per GSD bin (quantile bins of the frames' GSD, sampled pixels; bins are "

@@ -165,7 +165,7 @@ def test_by_cause_splits_the_unsafe_pixels_by_their_roughness_only_label(
     size = sum(f.label.size for f in ds)
     ev = evaluate(model, data, threshold=0.6, samples=2, seed=5, progress=False,
                   max_pixels_extra=size)  # fmt: skip
-    probs, causes = [], []
+    probs, causes, ceil4 = [], [], []
     for k, f in enumerate(ds):
         sr, ro = f.labels["slope_roughness"], f.labels["roughness_only"]
         keep = sr != 255
@@ -174,7 +174,8 @@ def test_by_cause_splits_the_unsafe_pixels_by_their_roughness_only_label(
         cause = np.where(sr == 1, "safe", np.where(ro == 0, "roughness", "slope_only"))
         probs.append(prob[keep])
         causes.append(cause[keep])
-    p, c = np.concatenate(probs), np.concatenate(causes)
+        ceil4.append(grid_ceiling(sr, 4)[keep])
+    p, c, g4 = np.concatenate(probs), np.concatenate(causes), np.concatenate(ceil4)
     got = ev.extra["by_cause"]
     assert set(got) == {"safe", "roughness", "slope_only"}
     assert sum(v["share"] for v in got.values()) == pytest.approx(1.0)
@@ -185,6 +186,8 @@ def test_by_cause_splits_the_unsafe_pixels_by_their_roughness_only_label(
     for key in ("roughness", "slope_only"):
         sel = (c == "safe") | (c == key)
         assert same(got[key]["auroc"], mw_auroc(p[sel], (c[sel] == "safe").astype(np.uint8)))
+        want = mw_auroc(g4[sel], (c[sel] == "safe").astype(np.uint8))
+        assert got[key]["ceiling_1_4_auroc"] == pytest.approx(want, abs=1e-6), key
     md = write_report({"sandpiper/slope_roughness": ev}, tmp_path, name="x")["md"].read_text()
     assert "| sandpiper/slope_roughness | unsafe by slope alone | " in md
     assert f"{got['slope_only']['auroc']:.3f} |" in md

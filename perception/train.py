@@ -303,49 +303,17 @@ def augment_with_targets(
     brightness: float = 0.2,
     gamma: float = 0.25,
     geometric: bool = True,
+    matrices: list[np.ndarray] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
     """:func:`augment_batch` with per-pixel ``targets`` (N, ..., H, W) beside the labels.
 
     The targets follow the label through the crop, flips and rotation and skip the photometric
     jitter; the draws from ``gen`` are the same with and without them, so adding a target
-    changes nothing else in a run. Returns ``(images, labels, targets or None)``.
+    changes nothing else in a run. Returns ``(images, labels, targets or None)``. A list
+    ``matrices`` receives each image's 2 x 2 direction matrix (its flips and turn,
+    :func:`perception.condition.spatial_matrix`).
     """
-    i, lab, t, _ = _augment(images, labels, targets, gen, crop_size=crop_size,
-                            brightness=brightness, gamma=gamma, geometric=geometric)  # fmt: skip
-    return i, lab, t
-
-
-def augment_conditioned(
-    images: Tensor,
-    labels: Tensor,
-    targets: Tensor | None,
-    values: Tensor,
-    names: Sequence[str],
-    gen: torch.Generator,
-    **kwargs: Any,
-) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
-    """:func:`augment_with_targets` (the same draws from ``gen``) that also turns the in-image
-    components of the direction conditions among ``names`` in the encoded (N, k) ``values`` by
-    each image's flips and turn (:func:`perception.condition.turned`). Returns ``(images,
-    labels, targets or None, values)``."""
-    i, lab, t, mats = _augment(images, labels, targets, gen, **kwargs)
-    return i, lab, t, turned(values, names, np.stack(mats))
-
-
-def _augment(
-    images: Tensor,
-    labels: Tensor,
-    targets: Tensor | None,
-    gen: torch.Generator,
-    *,
-    crop_size: int | None = None,
-    brightness: float = 0.2,
-    gamma: float = 0.25,
-    geometric: bool = True,
-) -> tuple[Tensor, Tensor, Tensor | None, list[np.ndarray]]:
-    """The augmentation itself; also each image's 2 x 2 direction matrix (its flips and turn,
-    :func:`perception.condition.spatial_matrix`)."""
-    out_i, out_l, out_t, mats = [], [], [], []
+    out_i, out_l, out_t, mats = [], [], [], ([] if matrices is None else matrices)
     for n, (img, lab) in enumerate(zip(images, labels, strict=True)):
         parts = [img, lab] if targets is None else [img, lab, targets[n]]  # moved together
         h, w = img.shape[-2:]
@@ -366,7 +334,7 @@ def _augment(
             k = k if square else 2 * (k % 2)
             if k:
                 parts = [torch.rot90(p, k, (-2, -1)) for p in parts]
-            if dims or k:
+            if matrices is not None and (dims or k):
                 mat = spatial_matrix(lambda x, d=dims, q=k: torch.rot90(x.flip(d), q, (-2, -1)))
             factor = _uniform(gen, 1.0 - brightness, 1.0 + brightness)
             g = math.exp(_uniform(gen, -gamma, gamma))
@@ -374,8 +342,25 @@ def _augment(
         for out, part in zip((out_i, out_l, out_t), parts, strict=False):
             out.append(part.contiguous())
         mats.append(mat)
-    targets_out = torch.stack(out_t) if out_t else None
-    return torch.stack(out_i), torch.stack(out_l), targets_out, mats
+    return torch.stack(out_i), torch.stack(out_l), (torch.stack(out_t) if out_t else None)
+
+
+def augment_conditioned(
+    images: Tensor,
+    labels: Tensor,
+    targets: Tensor | None,
+    values: Tensor,
+    names: Sequence[str],
+    gen: torch.Generator,
+    **kwargs: Any,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+    """:func:`augment_with_targets` (the same draws from ``gen``) that also turns the in-image
+    components of the direction conditions among ``names`` in the encoded (N, k) ``values`` by
+    each image's flips and turn (:func:`perception.condition.turned`). Returns ``(images,
+    labels, targets or None, values)``."""
+    mats: list[np.ndarray] = []
+    i, lab, t = augment_with_targets(images, labels, targets, gen, matrices=mats, **kwargs)
+    return i, lab, t, turned(values, names, np.stack(mats))
 
 
 # --------------------------------------------------------------------------- datasets

@@ -121,6 +121,29 @@ def _pair_count_auroc(p: np.ndarray, lab: np.ndarray) -> float:
     return float(((d > 0).sum() + 0.5 * (d == 0).sum()) / d.size)
 
 
+def _pairs(out: Path, checkpoints: list, data: Path, *args: str) -> tuple[Path, dict]:
+    """Run the script on ``checkpoints`` and the set ``a=data`` at 60 pixels a frame, with
+    ``args``; the table's path and its JSON."""
+    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", *map(str, checkpoints),
+                    "--set", f"a={data}", "--out", str(out), "--pixels", "60", *args],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    return out, json.loads(out.with_suffix(".json").read_text())
+
+
+def _mc_at_pixels(model, frames: list, samples: int, offset: int = 0) -> np.ndarray:
+    """mc_predict's P(safe) at each frame's sampled pixels, frame j's masks seeded with j, one
+    view; its condition planes from frame ``(j + offset) mod k``."""
+    from perception.condition import model_input
+    from perception.mc import mc_predict
+
+    k = len(frames)
+    return np.concatenate([
+        mc_predict(model, model_input(model, f.image, frames[(j + offset) % k][0].metadata),
+                   samples, seed=j, views=1).prob_safe.ravel()[idx]
+        for j, (f, idx) in enumerate(frames)
+    ])  # fmt: skip
+
+
 def test_pairs_auroc_is_the_pooled_auroc_of_the_mc_mean(two_sets, tmp_path) -> None:
     """The reported AUROC against the pair count of MC-mean P(safe) predicted here, frame by
     frame, on the pixels the script draws (frame k's masks seeded with k)."""
@@ -176,28 +199,15 @@ def test_ensemble_row_averages_each_member_at_its_share_of_the_passes(two_sets, 
     """``--ensemble``: the last row is the pair-count AUROC of the members' MC means averaged,
     each member predicted here at T / n passes (frame k's masks seeded with k), and a T that
     the members cannot share evenly is refused with a message that says so."""
-    from perception.condition import model_input
-    from perception.mc import mc_predict
     from perception.train import load_checkpoint
 
     a, _ = two_sets
-    out = tmp_path / "ens.md"
-    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(OFFICIAL), str(DEFAULT),
-                    "--set", f"a={a}", "--out", str(out), "--samples", "4", "--pixels", "60",
-                    "--ensemble"], check=True, capture_output=True, cwd=ROOT)  # fmt: skip
-    doc = json.loads(out.with_suffix(".json").read_text())
+    out, doc = _pairs(tmp_path / "ens.md", [OFFICIAL, DEFAULT], a, "--samples", "4", "--ensemble")
     rows = doc["rows"]
     assert doc["ensemble"] is True and len(rows) == 3
     assert rows[2]["checkpoint"] == "ensemble of the 2, T = 2 each"
     frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
-    members = []
-    for path in (OFFICIAL, DEFAULT):
-        model = load_checkpoint(path)[0]
-        members.append(np.concatenate([
-            mc_predict(model, model_input(model, f.image, f.metadata), 2, seed=j, views=1)
-            .prob_safe.ravel()[idx]
-            for j, (f, idx) in enumerate(frames)
-        ]))  # fmt: skip
+    members = [_mc_at_pixels(load_checkpoint(path)[0], frames, 2) for path in (OFFICIAL, DEFAULT)]
     pooled = (members[0] + members[1]) / 2
     assert rows[2]["auroc"] == pytest.approx(_pair_count_auroc(pooled, lab), abs=1e-9)
     assert rows[2]["diff"] == pytest.approx(rows[2]["auroc"] - rows[0]["auroc"], abs=1e-12)
@@ -217,8 +227,6 @@ def test_swap_condition_row_gives_each_frame_another_frames_planes(two_sets, tmp
     import torch
 
     from perception.bicnet import BICNet
-    from perception.condition import model_input
-    from perception.mc import mc_predict
     from perception.train import load_checkpoint
 
     model, meta = load_checkpoint(DEFAULT)
@@ -230,21 +238,13 @@ def test_swap_condition_row_gives_each_frame_another_frames_planes(two_sets, tmp
     torch.save({**meta, "arch": arch, "model": cond.state_dict()}, path)
     cond = load_checkpoint(path)[0]
     a, _ = two_sets
-    out = tmp_path / "swap.md"
-    subprocess.run([sys.executable, str(SCRIPT), "--checkpoints", str(DEFAULT), str(path),
-                    "--set", f"a={a}", "--out", str(out), "--samples", "2", "--pixels", "60",
-                    "--swap-condition"], check=True, capture_output=True, cwd=ROOT)  # fmt: skip
-    doc = json.loads(out.with_suffix(".json").read_text())
+    out, doc = _pairs(tmp_path / "swap.md", [DEFAULT, path], a, "--samples", "2",
+                      "--swap-condition")  # fmt: skip
     rows = doc["rows"]
     assert doc["swap_condition"] is True and len(rows) == 3
     assert rows[2]["checkpoint"] == f"{path}, another frame's sun, up"
     frames, lab, _, _ = _module()._sample([str(a)], pixels=60)
-    k = len(frames)
-    own, swapped = (np.concatenate([
-        mc_predict(cond, model_input(cond, f.image, frames[(j + s) % k][0].metadata), 2,
-                   seed=j, views=1).prob_safe.ravel()[idx]
-        for j, (f, idx) in enumerate(frames)
-    ]) for s in (0, k // 2))  # fmt: skip
+    own, swapped = (_mc_at_pixels(cond, frames, 2, s) for s in (0, len(frames) // 2))
     assert rows[1]["auroc"] == pytest.approx(_pair_count_auroc(own, lab), abs=1e-9)
     assert rows[2]["auroc"] == pytest.approx(_pair_count_auroc(swapped, lab), abs=1e-9)
     assert not np.allclose(own, swapped)  # the planes reach the network

@@ -89,6 +89,16 @@ def common_args(ap: argparse.ArgumentParser, pixels: int) -> None:
     ap.add_argument("--pixels", type=int, default=pixels, help="labelled pixels sampled a frame")
 
 
+def screen_args(ap: argparse.ArgumentParser) -> None:
+    """The options of a one-checkpoint validation screen (scripts/views_screen.py,
+    scripts/context_screen.py): checkpoint, validation datasets, out, pixels, bootstrap."""
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--val", nargs="+", required=True, metavar="DIR", help="labelled datasets")
+    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
+    ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
+    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
+
+
 def predict(model, frames: list, samples: int, views: int, desc: str,
             shifts: int = 1, swap: bool = False) -> np.ndarray:  # fmt: skip
     """MC-mean P(safe) at the sampled pixels of ``frames``, frame ``j``'s masks seeded with j,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,9 @@ from perception.evaluate import CAUSES, SAFE, label_causes
 from perception.mc import mc_predict
 from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
 from perception.train import load_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkpoint_pairs import screen_args  # noqa: E402  (the options it shares)
 
 
 def centre(side: int, stride: int) -> slice:
@@ -79,14 +83,10 @@ def screen(model, roots: list[str], samples: int, views: int, shifts: int,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--val", nargs="+", required=True, help="labelled datasets (both modes)")
-    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
+    screen_args(ap)  # --checkpoint, --val (both label modes), --out, --pixels, --boot
     ap.add_argument("--samples", type=int, default=8, help="MC passes")
     ap.add_argument("--views", type=int, default=4, help="dihedral views (perception.mc)")
     ap.add_argument("--shifts", type=int, default=2, help="grid phases (perception.mc)")
-    ap.add_argument("--pixels", type=int, default=4000, help="centre pixels sampled a frame")
-    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples")
     args = ap.parse_args()
     model = load_checkpoint(args.checkpoint)[0]
     d = screen(model, args.val, args.samples, args.views, args.shifts, args.pixels)

@@ -32,7 +32,7 @@ from perception.metrics import auroc, auroc_difference_interval
 from perception.train import load_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from checkpoint_pairs import _sample, predict  # noqa: E402  (its seeded pixels and MC masks)
+from checkpoint_pairs import _sample, predict, screen_args  # noqa: E402  (its seeded pixels and MC masks)
 
 DEFAULT_COMBOS = ("1:1", "2:1", "4:1", "8:1")
 
@@ -61,11 +61,7 @@ def _name(c: tuple[int, int, int]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--val", nargs="+", required=True, metavar="DIR")
-    ap.add_argument("--out", required=True, help="markdown table (a .json beside it)")
-    ap.add_argument("--pixels", type=int, default=4000, help="labelled pixels sampled a frame")
-    ap.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the frames")
+    screen_args(ap)
     ap.add_argument("--combos", nargs="+", type=_combo,
                     default=[_combo(c) for c in DEFAULT_COMBOS], metavar="V:P",
                     help="views:shifts[@passes] to score (default: views 1, 2, 4, 8 at one phase, "

@@ -31,7 +31,7 @@ import numpy as np
 
 __all__ = ["CONDITIONS", "GSD_RANGE_M", "WIDTHS", "camera_vectors", "check_condition",
            "condition_values", "conditioned", "direction_pairs", "encode_gsd", "model_input",
-           "plane_count", "spatial_matrix", "turned"]  # fmt: skip
+           "plane_count", "spatial_matrix", "turned", "view_metadata"]  # fmt: skip
 
 CONDITIONS: tuple[str, ...] = ("gsd", "sun", "up")
 # planes per condition: the GSD is a scalar, the directions are 3-vectors in the camera frame
@@ -157,6 +157,17 @@ def condition_values(names: Sequence[str], frame: Mapping[str, Any]) -> np.ndarr
             vectors = camera_vectors(frame) if vectors is None else vectors
             out.extend(float(np.clip((c + 1.0) / 2.0, 0.0, 1.0)) for c in vectors[name])
     return np.asarray(out, np.float32)
+
+
+def view_metadata(gsd_m: float, pose: Any = None, sun: Any = None) -> dict[str, Any]:
+    """The frame metadata :func:`condition_values` reads, for a view rendered at ``gsd_m`` with
+    an :class:`hd_gym.camera.Pose` ``pose`` and an :class:`hd_gym.scene.Sun` ``sun`` (both or
+    neither; without them only ``gsd`` can be read)."""
+    meta: dict[str, Any] = {"gsd_m": float(gsd_m)}
+    if pose is not None and sun is not None:
+        meta["pose"] = {"rotation": np.asarray(pose.rotation).tolist()}
+        meta["sun"] = sun.to_dict()
+    return meta
 
 
 def conditioned(image: Any, values: Any) -> Any:

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from perception.bicnet import SHIFTS, BICNet, check_shifts, check_views, fold_batchnorm, mc_dropout
-from perception.condition import direction_pairs, plane_count, spatial_matrix
+from perception.condition import direction_pairs, plane_count, spatial_matrix, turned
 
 __all__ = [
     "DIHEDRAL",
@@ -286,16 +286,11 @@ def _directed(model: BICNet, fwd: Callable[[Tensor], Tensor]) -> Callable[[Tenso
     if np.array_equal(mat, np.eye(2)):
         return fwd
     base = model.in_channels - plane_count(names)
-    m = torch.as_tensor(mat, dtype=torch.float32)
 
     def turned_fwd(x: Tensor) -> Tensor:
         y = fwd(x).clone()
-        for ix, iy in pairs:
-            cx, cy = base + ix, base + iy
-            xy = torch.stack([y[:, cx, 0, 0], y[:, cy, 0, 0]], -1) * 2.0 - 1.0
-            new = (xy @ m.to(xy).T + 1.0) / 2.0
-            y[:, cx] = new[:, 0, None, None]
-            y[:, cy] = new[:, 1, None, None]
+        values = turned(y[:, base:, 0, 0], names, mat)  # the planes are constant
+        y[:, base:] = values[:, :, None, None]
         return y
 
     return turned_fwd

@@ -961,6 +961,7 @@ def _train(
 
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
     try:
+        turns = bool(direction_pairs(cfg.condition))
         for epoch in range(start, end):
             t0 = time.perf_counter()
             model.train()
@@ -981,7 +982,7 @@ def _train(
                 img, lab, cond, tgt = _split(parts)
                 jitter = dict(crop_size=cfg.crop_size, brightness=cfg.brightness,
                               gamma=cfg.gamma, geometric=cfg.augment)  # fmt: skip
-                if cond is not None and direction_pairs(cfg.condition):  # turned with the image
+                if cond is not None and turns:  # the directions turn with the image
                     img, lab, tgt, cond = augment_conditioned(
                         img, lab, tgt, cond, cfg.condition, aug, **jitter
                     )

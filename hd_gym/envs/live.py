@@ -53,7 +53,7 @@ def make_view(
 
     from hd_gym.camera import get_camera, place_camera
     from perception import mc_predict
-    from perception.condition import model_input
+    from perception.condition import model_input, view_metadata
 
     center = np.asarray(center_xy, np.float64).reshape(2)
     z, _ = scene.surface_at(center[:1], center[1:])
@@ -68,12 +68,7 @@ def make_view(
     t0 = time.perf_counter()
     frame = renderer.render(scene, cam_model, pose, sun, seed=int(seed), modes=(hazard_mode,))
     t1 = time.perf_counter()
-    meta = {
-        "gsd_m": float(gsd_m),
-        "pose": {"rotation": pose.rotation.tolist()},
-        "sun": sun.to_dict(),
-    }  # what a conditioned model reads (perception.condition)
-    image = model_input(model, frame.image, meta)
+    image = model_input(model, frame.image, view_metadata(gsd_m, pose, sun))
     mc = mc_predict(model, image, samples=int(mc_samples), seed=int(seed), device=device)
     t2 = time.perf_counter()
     points = np.asarray(frame.points, np.float32)

@@ -471,13 +471,10 @@ def _perceive(model: Any, image: np.ndarray, samples: int, seed: int, window: in
     on them (every tile shares the frame's camera attitude and sun)."""
     import torch
 
-    from perception.condition import model_input
+    from perception.condition import model_input, view_metadata
     from perception.mc import mc_predict_tiled
 
-    meta: dict[str, Any] = {"gsd_m": float(gsd_m)}
-    if pose is not None and sun is not None:
-        meta.update(pose={"rotation": np.asarray(pose.rotation).tolist()}, sun=sun.to_dict())
-    image = model_input(model, image, meta)
+    image = model_input(model, image, view_metadata(gsd_m, pose, sun))
 
     threads = torch.get_num_threads()
     torch.set_num_threads(PERCEPTION_THREADS)

@@ -266,7 +266,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       select=args.select, condition=condition,
                       aux_depth=args.aux_depth, aux_target=args.aux_target,
                       high_depth=args.high_depth, init=args.init,
-                      distill=args.distill, distill_weight=args.distill_weight)  # fmt: skip
+                      distill=args.distill, distill_weight=args.distill_weight,
+                      slope_weight=args.slope_weight)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -435,6 +436,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.5,
         metavar="W",
         help="share of the main head's loss given to the teacher's predictions, in (0, 1]",
+    )
+    p.add_argument(
+        "--slope-weight",
+        type=float,
+        default=1.0,
+        metavar="W",
+        help="count each pixel unsafe by slope alone (unsafe in the slope & roughness labels, "
+        "safe in the roughness-only ones) W times in the loss; 1: every pixel alike",
     )
     p.add_argument(
         "--condition",

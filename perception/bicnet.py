@@ -27,6 +27,7 @@ the prefix (see :mod:`perception.mc`).
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from perception.condition import check_condition, plane_count
+from perception.metrics import SLOPE_ALONE_LABEL, UNSAFE_LABEL
 
 __all__ = [
     "BICNet",
@@ -500,11 +502,16 @@ def cascade_loss(
     weights: Sequence[float] = CASCADE_WEIGHTS,
     ignore_index: int = 255,
     resolution: str = "nearest",
+    slope_weight: float = 1.0,
 ) -> Tensor:
     """Weighted cross entropy over the cascade outputs ``(out_1/4, aux_1/8, aux_1/16)``.
 
     ``labels`` (N, H, W) are integer class indices at input resolution; ``ignore_index``
-    pixels are excluded (a scale whose pixels are all ignored contributes 0).
+    pixels are excluded (a scale whose pixels are all ignored contributes 0). Labels may also
+    hold :data:`perception.metrics.SLOPE_ALONE_LABEL` (unsafe by slope alone,
+    :func:`perception.metrics.slope_alone_coded`): those pixels are unsafe, and each counts
+    ``slope_weight`` times in a weighted mean (``"full"`` and ``"nearest"``; 1 is the plain
+    mean).
 
     * ``"nearest"`` (the original ICNet recipe): labels resized by nearest neighbour to each
       output's size, which keeps one label pixel per output pixel (1/16 for the main head).
@@ -523,10 +530,16 @@ def cascade_loss(
         raise ValueError(f"got {len(outputs)} outputs but {len(weights)} weights")
     if labels.dim() != 3:
         raise ValueError(f"labels must be (N, H, W), got shape {tuple(labels.shape)}")
+    if not math.isfinite(slope_weight) or slope_weight <= 0:
+        raise ValueError(f"slope_weight must be positive, got {slope_weight}")
+    if resolution == "soft" and slope_weight != 1.0:
+        raise ValueError("slope_weight needs the 'full' or 'nearest' loss, not 'soft'")
     total = outputs[0].new_zeros(())
     for out, w in zip(outputs, weights, strict=True):
         if resolution == "soft":
-            total = total + w * _soft_ce(out, labels, ignore_index)
+            coded = labels == SLOPE_ALONE_LABEL
+            plain = labels.masked_fill(coded, UNSAFE_LABEL) if bool(coded.any()) else labels
+            total = total + w * _soft_ce(out, plain, ignore_index)
             continue
         if resolution == "full":
             out = _resize(out.contiguous(), (labels.shape[-2], labels.shape[-1]))  # as eval
@@ -534,9 +547,18 @@ def cascade_loss(
         else:
             lab = F.interpolate(labels[:, None].float(), size=out.shape[-2:], mode="nearest")
             lab = lab[:, 0].long()
-        valid = (lab != ignore_index).sum()
-        ce = F.cross_entropy(out, lab, ignore_index=ignore_index, reduction="sum")
-        total = total + w * ce / valid.clamp(min=1)
+        coded = lab == SLOPE_ALONE_LABEL
+        if bool(coded.any()):
+            lab = lab.masked_fill(coded, UNSAFE_LABEL)
+        if slope_weight == 1.0:
+            valid = (lab != ignore_index).sum()
+            ce = F.cross_entropy(out, lab, ignore_index=ignore_index, reduction="sum")
+            total = total + w * ce / valid.clamp(min=1)
+            continue
+        ce = F.cross_entropy(out, lab, ignore_index=ignore_index, reduction="none")
+        pix = (lab != ignore_index).to(ce.dtype)
+        pix = torch.where(coded, pix * slope_weight, pix)
+        total = total + w * (ce * pix).sum() / pix.sum().clamp(min=1)
     return total
 
 

@@ -39,13 +39,19 @@ from perception.bicnet import BICNet
 from perception.calibration import PrecisionCoverage, precision_coverage, precision_coverage_png
 from perception.condition import model_input
 from perception.mc import LN2, mc_predict, screen
-from perception.metrics import (
+from perception.metrics import (  # noqa: F401 - the causes are evaluate's API too
+    CAUSES,
     IGNORE_LABEL,
+    ROUGH,
+    SAFE,
+    SLOPE_ONLY,
+    UNKNOWN,
     SafetyCounts,
     auroc,
     error_detection_auroc,
     expected_calibration_error,
     grid_ceiling,
+    label_causes,
     pavpu,
 )
 
@@ -238,25 +244,6 @@ def _by_gsd(
             row[f"ceiling_1_{f}_accuracy"] = _fraction((c > 0.5) == safe)
         rows.append(row)
     return rows
-
-
-# the cause of a sampled pixel's label, where the slope & roughness labels are scored and the
-# frame also holds its roughness-only labels: safe, unsafe by roughness, unsafe by slope alone
-SAFE, ROUGH, SLOPE_ONLY, UNKNOWN = 0, 1, 2, -1
-CAUSES: tuple[tuple[str, int], ...] = (("roughness", ROUGH), ("slope_only", SLOPE_ONLY))
-
-
-def label_causes(label: np.ndarray, rough: np.ndarray) -> np.ndarray:
-    """Each pixel's cause (:data:`SAFE`, :data:`ROUGH`, :data:`SLOPE_ONLY`, or :data:`UNKNOWN`
-    where either label is ignored) from its slope & roughness ``label`` and its roughness-only
-    label ``rough``: unsafe by roughness where the roughness-only label is unsafe, unsafe by
-    slope alone where only the slope & roughness label is."""
-    cause = np.full(label.shape, UNKNOWN, np.int8)
-    known = (label != IGNORE_LABEL) & (rough != IGNORE_LABEL)
-    cause[known & (label == 1)] = SAFE
-    cause[known & (label == 0) & (rough == 0)] = ROUGH
-    cause[known & (label == 0) & (rough == 1)] = SLOPE_ONLY
-    return cause
 
 
 def _by_cause(

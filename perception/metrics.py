@@ -62,16 +62,53 @@ __all__ = [
     "error_detection_auroc",
     "expected_calibration_error",
     "grid_ceiling",
+    "label_causes",
     "pavpu",
     "per_image_counts",
     "per_image_metrics",
     "safety_metrics",
+    "slope_alone_coded",
     "total_counts",
 ]
 
 IGNORE_LABEL = 255
 SAFE_LABEL = 1
 UNSAFE_LABEL = 0
+
+# a training-only label value: unsafe by slope alone (:func:`slope_alone_coded`), which the
+# loss counts as unsafe with its own weight (:func:`perception.bicnet.cascade_loss`)
+SLOPE_ALONE_LABEL = 2
+
+
+# the cause of a sampled pixel's label, where the slope & roughness labels are scored and the
+# frame also holds its roughness-only labels: safe, unsafe by roughness, unsafe by slope alone
+SAFE, ROUGH, SLOPE_ONLY, UNKNOWN = 0, 1, 2, -1
+CAUSES: tuple[tuple[str, int], ...] = (("roughness", ROUGH), ("slope_only", SLOPE_ONLY))
+
+
+def label_causes(label: np.ndarray, rough: np.ndarray) -> np.ndarray:
+    """Each pixel's cause (:data:`SAFE`, :data:`ROUGH`, :data:`SLOPE_ONLY`, or :data:`UNKNOWN`
+    where either label is ignored) from its slope & roughness ``label`` and its roughness-only
+    label ``rough``: unsafe by roughness where the roughness-only label is unsafe, unsafe by
+    slope alone where only the slope & roughness label is."""
+    cause = np.full(label.shape, UNKNOWN, np.int8)
+    known = (label != IGNORE_LABEL) & (rough != IGNORE_LABEL)
+    cause[known & (label == 1)] = SAFE
+    cause[known & (label == 0) & (rough == 0)] = ROUGH
+    cause[known & (label == 0) & (rough == 1)] = SLOPE_ONLY
+    return cause
+
+
+def slope_alone_coded(label: np.ndarray, rough: np.ndarray) -> np.ndarray:
+    """The slope & roughness ``label`` (uint8) with its pixels unsafe by slope alone (where the
+    roughness-only label ``rough`` is safe) set to :data:`SLOPE_ALONE_LABEL`: what a loss that
+    weights those pixels trains on. Everything else is ``label`` unchanged."""
+    if label.shape != rough.shape:
+        raise ValueError(f"label {label.shape} and roughness-only label {rough.shape} differ in "
+                         "shape: both must be one frame's labels")  # fmt: skip
+    out = np.asarray(label, np.uint8).copy()
+    out[label_causes(label, rough) == SLOPE_ONLY] = SLOPE_ALONE_LABEL
+    return out
 
 
 # --------------------------------------------------------------------------- validation

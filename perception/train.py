@@ -63,7 +63,7 @@ from perception.curves import LOG_COLUMNS
 from perception.depth_target import TARGETS, depth_loss, frame_target
 from perception.distill import distill_loss, teacher_probabilities
 from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, SafetyCounts, ScoreHistogram
+from perception.metrics import IGNORE_LABEL, SafetyCounts, ScoreHistogram, slope_alone_coded
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -129,6 +129,11 @@ class TrainConfig:
     predictions the main head also learns (:mod:`perception.distill`; training only):
     ``distill_weight`` of the main head's hard-label cross entropy is replaced by the cross
     entropy against the teacher's P(safe); the auxiliary heads keep the labels.
+    ``slope_weight``: how many times each pixel unsafe by slope alone (unsafe in the slope &
+    roughness labels, safe in the roughness-only ones, which every frame holds) counts in
+    every head's loss (:func:`perception.bicnet.cascade_loss`); 1 (the default) weights every
+    label pixel alike. Other than 1 it needs slope & roughness labels and the ``"full"`` or
+    ``"nearest"`` loss; validation is unweighted either way.
     """
 
     train_dirs: tuple[str, ...]
@@ -162,6 +167,7 @@ class TrainConfig:
     init: str | None = None
     distill: str | None = None
     distill_weight: float = 0.5
+    slope_weight: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -187,6 +193,16 @@ class TrainConfig:
         for name in ("init", "distill"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, str(getattr(self, name)))
+        sw = self.slope_weight
+        if isinstance(sw, bool) or not math.isfinite(sw) or sw <= 0:
+            raise ValueError(f"slope_weight must be a positive number, got {sw!r}")
+        if sw != 1.0 and self.loss_resolution == "soft":
+            raise ValueError("slope_weight needs loss_resolution 'full' or 'nearest', not 'soft'")
+        if sw != 1.0 and self.label_mode not in (None, "slope_roughness"):
+            raise ValueError(
+                f"slope_weight weights the slope & roughness labels; label_mode "
+                f"{self.label_mode!r} has no pixels unsafe by slope alone"
+            )
         w = self.distill_weight
         if isinstance(w, bool) or not math.isfinite(w) or not 0.0 < w <= 1.0:
             raise ValueError(f"distill_weight must be in (0, 1], got {w!r}")
@@ -408,6 +424,11 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
                 f"dataset {ds.root} has {size} px images; BICNet needs multiples of 32"
                 + ("" if ds in val_ds else " (or set crop_size)")
             )
+    if cfg.slope_weight != 1.0 and cfg.label_mode is None:
+        for ds in train_ds:
+            if ds.mode != "slope_roughness":
+                raise ValueError(f"slope_weight needs slope & roughness labels, but {ds.root} "
+                                 f"is a {ds.mode!r} dataset (or set label_mode)")  # fmt: skip
     if cfg.crop_size is None and len({int(d.manifest["size"]) for d in train_ds}) > 1:
         raise ValueError("the training datasets differ in image size: set crop_size")
     return train_ds, val_ds
@@ -450,13 +471,21 @@ class _Frames(torch.utils.data.Dataset):
     """A dataset's image and label tensors, with each frame's condition values (``names``) and
     its geometry target of kind ``depth`` (None: none) as asked; items are dicts with the keys
     ``image``, ``label`` and, as asked, ``condition`` and ``depth``. Geometry targets are
-    computed once per process and kept (float16, 128 KiB a 256 px frame)."""
+    computed once per process and kept (float16, 128 KiB a 256 px frame). With ``causes`` the
+    label is the slope & roughness label with its pixels unsafe by slope alone coded
+    (:func:`perception.metrics.slope_alone_coded`)."""
 
     def __init__(
-        self, ds: Dataset, names: Sequence[str], mode: str | None, depth: str | None
+        self,
+        ds: Dataset,
+        names: Sequence[str],
+        mode: str | None,
+        depth: str | None,
+        causes: bool = False,
     ) -> None:
         self.ds = ds
         self.frames = ds.as_torch(mode=mode)
+        self.causes = causes
         self.values = torch.from_numpy(frame_conditions(ds, names)) if names else None
         self.depth = depth
         self._targets: dict[int, Tensor] = {}
@@ -465,7 +494,13 @@ class _Frames(torch.utils.data.Dataset):
         return len(self.frames)
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
-        img, lab = self.frames[index]
+        if self.causes:
+            image, label = self.ds.image_and_label(index, "slope_roughness")
+            _, rough = self.ds.image_and_label(index, "roughness_only")
+            img = torch.from_numpy(image.astype(np.float32) / 255.0)[None]
+            lab = torch.from_numpy(slope_alone_coded(label, rough).astype(np.int64))
+        else:
+            img, lab = self.frames[index]
         item = {"image": img, "label": lab}
         if self.values is not None:
             item["condition"] = self.values[index]
@@ -486,8 +521,9 @@ def _torch_data(ds: Dataset, cfg: TrainConfig, *, training: bool = False) -> Any
     """The torch dataset training (``training``) and validation read: (image, label) pairs, or
     :class:`_Frames`' dicts when the run has conditions or (in training) a geometry target."""
     depth = cfg.aux_target if training and cfg.aux_depth > 0 else None
-    if cfg.condition or depth:
-        return _Frames(ds, cfg.condition, cfg.label_mode, depth)
+    causes = training and cfg.slope_weight != 1.0
+    if cfg.condition or depth or causes:
+        return _Frames(ds, cfg.condition, cfg.label_mode, depth, causes)
     return ds.as_torch(mode=cfg.label_mode)
 
 
@@ -994,14 +1030,16 @@ def _train(
                 if cfg.channels_last:
                     img = img.contiguous(memory_format=torch.channels_last)
                 outputs = model(img)
+                res, sw = cfg.loss_resolution, cfg.slope_weight
                 if teacher is None:
-                    loss = cascade_loss(outputs[:3], lab, resolution=cfg.loss_resolution)
+                    loss = cascade_loss(outputs[:3], lab, resolution=res, slope_weight=sw)
                     total = loss
                 else:  # the logged loss stays the hard-label cascade loss
-                    res = cfg.loss_resolution
                     w_main, *w_aux = CASCADE_WEIGHTS
-                    main_ce = cascade_loss(outputs[:1], lab, weights=(1.0,), resolution=res)
-                    aux = cascade_loss(outputs[1:3], lab, weights=w_aux, resolution=res)
+                    main_ce = cascade_loss(outputs[:1], lab, weights=(1.0,), resolution=res,
+                                           slope_weight=sw)  # fmt: skip
+                    aux = cascade_loss(outputs[1:3], lab, weights=w_aux, resolution=res,
+                                       slope_weight=sw)  # fmt: skip
                     kd = distill_loss(outputs[0], teacher_probabilities(teacher, img), lab)
                     loss = w_main * main_ce + aux
                     total = loss + w_main * cfg.distill_weight * (kd - main_ce)

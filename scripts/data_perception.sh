@@ -20,6 +20,8 @@
 # SEED=S trains with another seed (initialisation, data order, augmentation, MC masks; default
 # 0, the seed of every run before), into OUT ..._seed$S: the same frames and schedule, so two
 # seeds differ by what a training seed moves, and may be pooled.
+# SLOPE_WEIGHT=W counts each pixel unsafe by slope alone W times in the loss (bennu-hd train
+# --slope-weight), into OUT ..._slopew$W; validation and selection stay unweighted.
 # CONDITION=NAMES (comma-separated, e.g. sun,up) feeds those per-frame values as input planes
 # (perception.condition: the sun and gravity directions in the camera frame), into OUT
 # ..._cond_<names joined by _>; everything else as the unconditioned run.
@@ -72,6 +74,16 @@ if [ -n "$CONDITION" ]; then
     fi
     suffix="${suffix}_cond_${CONDITION//,/_}" head_env="$head_env CONDITION=$CONDITION"
     train_args+=(--condition "$CONDITION")
+fi
+SLOPE_WEIGHT=${SLOPE_WEIGHT:-1}
+if [ "$SLOPE_WEIGHT" != 1 ]; then
+    if ! [[ "$SLOPE_WEIGHT" =~ ^[0-9]+(\.[0-9]+)?$ ]] || [ "$MODE" != slope_roughness ]; then
+        echo "SLOPE_WEIGHT must be a positive number and needs MODE=slope_roughness, got" \
+            "SLOPE_WEIGHT=$SLOPE_WEIGHT MODE=$MODE" >&2
+        exit 2
+    fi
+    suffix="${suffix}_slopew$SLOPE_WEIGHT" head_env="$head_env SLOPE_WEIGHT=$SLOPE_WEIGHT"
+    train_args+=(--slope-weight "$SLOPE_WEIGHT")
 fi
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}

@@ -1,0 +1,157 @@
+"""A loss weighted toward the pixels unsafe by slope alone (``TrainConfig.slope_weight``):
+the coded labels, the weighted cross entropy against a per-pixel loop, and the training path."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hd_gym.cli import main
+from hd_gym.dataset import Dataset
+from perception.bicnet import CASCADE_WEIGHTS, cascade_loss
+from perception.metrics import SLOPE_ALONE_LABEL, slope_alone_coded
+from perception.train import TrainConfig, _torch_data, train
+
+FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5,
+            loss_resolution="full")  # fmt: skip
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _config(data: dict[str, Path], **kw: object) -> TrainConfig:
+    return TrainConfig(train_dirs=(str(data["train"]),), val_dirs=(str(data["val"]),),
+                       **{**FAST, **kw})  # fmt: skip
+
+
+def test_coded_labels_by_hand() -> None:
+    label = np.array([[1, 0, 0, 255], [0, 1, 0, 0]], np.uint8)
+    rough = np.array([[1, 0, 1, 1], [255, 1, 1, 0]], np.uint8)
+    # unsafe & rough unsafe: 0; unsafe & rough safe: slope alone; rough ignored: stays unsafe
+    want = np.array([[1, 0, 2, 255], [0, 1, 2, 0]], np.uint8)
+    np.testing.assert_array_equal(slope_alone_coded(label, rough), want)
+    assert SLOPE_ALONE_LABEL == 2
+    with pytest.raises(ValueError, match="differ in shape"):
+        slope_alone_coded(label, rough[:, :3])
+
+
+def _loop_loss(outputs, labels, weight: float) -> float:
+    """The weighted cascade loss, pixel by pixel: each head's logits upsampled bilinearly
+    (align_corners) to the labels, -log softmax of the pixel's class (slope alone counting as
+    unsafe), weighted ``weight`` at slope-alone pixels, 1 elsewhere, 0 where ignored."""
+    total = 0.0
+    n, hh, ww = labels.shape
+    for out, head_w in zip(outputs, CASCADE_WEIGHTS, strict=True):
+        up = F.interpolate(out.double(), size=(hh, ww), mode="bilinear", align_corners=True)
+        num = den = 0.0
+        for i in range(n):
+            for y in range(hh):
+                for x in range(ww):
+                    c = int(labels[i, y, x])
+                    if c == 255:
+                        continue
+                    z = up[i, :, y, x].tolist()
+                    cls = 0 if c == SLOPE_ALONE_LABEL else c
+                    ce = math.log(sum(math.exp(v) for v in z)) - z[cls]
+                    w = weight if c == SLOPE_ALONE_LABEL else 1.0
+                    num += w * ce
+                    den += w
+        total += head_w * num / max(den, 1.0)
+    return total
+
+
+def _batch(seed: int = 0, size: int = 13):
+    g = torch.Generator().manual_seed(seed)
+    outputs = [torch.randn(2, 2, s, s, generator=g) for s in (4, 2, 1)]
+    labels = torch.randint(0, 3, (2, size, size), generator=g)
+    labels[torch.rand(2, size, size, generator=g) < 0.1] = 255
+    return outputs, labels
+
+
+@pytest.mark.parametrize("weight", [1.0, 3.0, 0.5])
+def test_weighted_loss_against_a_pixel_loop(weight: float) -> None:
+    outputs, labels = _batch()
+    got = float(cascade_loss(outputs, labels, resolution="full", slope_weight=weight))
+    assert got == pytest.approx(_loop_loss(outputs, labels, weight), rel=1e-5)
+
+
+def test_weight_one_is_the_plain_loss_and_the_weight_moves_it() -> None:
+    outputs, labels = _batch(1, size=16)  # the soft loss needs whole blocks
+    plain = labels.masked_fill(labels == SLOPE_ALONE_LABEL, 0)
+    for res in ("full", "nearest", "soft"):
+        a = cascade_loss(outputs, labels, resolution=res)
+        b = cascade_loss(outputs, plain, resolution=res)
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for res in ("full", "nearest"):
+        heavier = cascade_loss(outputs, labels, resolution=res, slope_weight=4.0)
+        assert not torch.isclose(heavier, cascade_loss(outputs, plain, resolution=res))
+    with pytest.raises(ValueError, match="not 'soft'"):
+        cascade_loss(outputs, labels, resolution="soft", slope_weight=2.0)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="slope_weight"):
+            cascade_loss(outputs, labels, resolution="full", slope_weight=bad)
+
+
+def test_config_checks(tiny_train_val) -> None:
+    for bad in (0.0, -2.0, float("inf"), True):
+        with pytest.raises(ValueError, match="slope_weight"):
+            _config(tiny_train_val, slope_weight=bad)
+    with pytest.raises(ValueError, match="not 'soft'"):
+        _config(tiny_train_val, slope_weight=2.0, loss_resolution="soft")
+    with pytest.raises(ValueError, match="no pixels unsafe by slope alone"):
+        _config(tiny_train_val, slope_weight=2.0, label_mode="roughness_only")
+
+
+def test_training_reads_coded_labels_and_validation_plain_ones(tiny_train_val) -> None:
+    ds = Dataset(tiny_train_val["train"])
+    cfg = _config(tiny_train_val, slope_weight=3.0)
+    train_items = _torch_data(ds, cfg, training=True)
+    val_items = _torch_data(ds, cfg, training=False)
+    coded_total = 0
+    for k in range(len(ds)):
+        image, label = ds.image_and_label(k, "slope_roughness")
+        _, rough = ds.image_and_label(k, "roughness_only")
+        item = train_items[k]
+        want = slope_alone_coded(label, rough)
+        np.testing.assert_array_equal(item["label"].numpy(), want)
+        np.testing.assert_array_equal(item["image"][0].numpy(), image / np.float32(255.0))
+        coded_total += int((want == SLOPE_ALONE_LABEL).sum())
+        _, plain = val_items[k]
+        np.testing.assert_array_equal(plain.numpy(), label)
+    assert coded_total > 0, "the tiny training set should hold pixels unsafe by slope alone"
+
+
+def test_weighted_run_differs_resumes_exactly_and_records_its_weight(
+    tiny_train_val, tmp_path: Path
+) -> None:
+    cfg = _config(tiny_train_val, head="hires", dropout=0.2, epochs=2, slope_weight=3.0)
+    train(cfg, tmp_path / "straight", progress=False)
+    train(cfg, tmp_path / "resumed", progress=False, stop_after=1)
+    train(cfg, tmp_path / "resumed", resume=True, progress=False)
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert a["config"]["slope_weight"] == 3.0
+    plain = _config(tiny_train_val, head="hires", dropout=0.2, epochs=2)
+    train(plain, tmp_path / "plain", progress=False)
+    c = torch.load(tmp_path / "plain" / "last.pt", weights_only=True)
+    assert not torch.equal(a["model"]["hires_cls.weight"], c["model"]["hires_cls.weight"])
+    # the same run directory cannot be resumed with another weight
+    with pytest.raises(ValueError, match="slope_weight"):
+        train(_config(tiny_train_val, head="hires", dropout=0.2, epochs=3, slope_weight=2.0),
+              tmp_path / "straight", resume=True, progress=False)  # fmt: skip
+
+
+def test_cli_flag(tiny_train_val, tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    rc = main(["train", "--train", str(tiny_train_val["train"]), "--val",
+               str(tiny_train_val["val"]), "--out", str(out), "--epochs", "1", "--batch-size",
+               "2", "--crop-size", "32", "--mc-samples", "2", "--loss-resolution", "full",
+               "--slope-weight", "2.5"])  # fmt: skip
+    assert rc == 0
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    assert ckpt["config"]["slope_weight"] == 2.5

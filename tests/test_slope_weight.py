@@ -16,6 +16,7 @@ from hd_gym.dataset import Dataset
 from perception.bicnet import CASCADE_WEIGHTS, cascade_loss
 from perception.metrics import SLOPE_ALONE_LABEL, slope_alone_coded
 from perception.train import TrainConfig, _torch_data, train
+from tests._train_runs import straight_and_resumed
 
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5,
             loss_resolution="full")  # fmt: skip
@@ -129,12 +130,7 @@ def test_weighted_run_differs_resumes_exactly_and_records_its_weight(
     tiny_train_val, tmp_path: Path
 ) -> None:
     cfg = _config(tiny_train_val, head="hires", dropout=0.2, epochs=2, slope_weight=3.0)
-    train(cfg, tmp_path / "straight", progress=False)
-    train(cfg, tmp_path / "resumed", progress=False, stop_after=1)
-    train(cfg, tmp_path / "resumed", resume=True, progress=False)
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    a, _ = straight_and_resumed(cfg, tmp_path)
     assert a["config"]["slope_weight"] == 3.0
     plain = _config(tiny_train_val, head="hires", dropout=0.2, epochs=2)
     train(plain, tmp_path / "plain", progress=False)

@@ -13,6 +13,7 @@ from hd_gym.cli import main
 from perception.bicnet import BICNet, cascade_loss
 from perception.distill import distill_loss, teacher_probabilities
 from perception.train import TrainConfig, init_from, load_checkpoint, train
+from tests._train_runs import straight_and_resumed
 
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5)
 
@@ -28,18 +29,6 @@ def data(tiny_train_val) -> dict[str, Path]:
 def _config(data: dict[str, Path], **kw: object) -> TrainConfig:
     return TrainConfig(train_dirs=(str(data["train"]),), val_dirs=(str(data["val"]),),
                        **{**FAST, **kw})  # fmt: skip
-
-
-def _straight_and_resumed(cfg: TrainConfig, tmp: Path) -> tuple[dict, dict]:
-    """The last checkpoints of a run straight through and of the same run stopped after one
-    epoch and resumed, after checking that their weights are equal bit for bit."""
-    train(cfg, tmp / "straight", progress=False)
-    train(cfg, tmp / "resumed", progress=False, stop_after=1)
-    train(cfg, tmp / "resumed", resume=True, progress=False)
-    a = torch.load(tmp / "straight" / "last.pt", weights_only=True)
-    b = torch.load(tmp / "resumed" / "last.pt", weights_only=True)
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
-    return a, b
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +103,7 @@ def test_training_starts_from_init_and_resumes_exactly(
     assert meta["init"]["fresh"] == ["classifier.weight", "classifier.bias"]
     assert meta["config"]["init"] == str(hires_run)
     # two epochs straight against one, then a resume: the same weights, bit for bit
-    a, b = _straight_and_resumed(
+    a, b = straight_and_resumed(
         _config(data, head="official", dropout=0.2, init=str(hires_run), epochs=2), tmp_path
     )
     assert a["init"] == b["init"]
@@ -169,7 +158,7 @@ def test_distilled_run_records_its_teacher_and_resumes_exactly(
 ) -> None:
     cfg = _config(data, head="official", dropout=0.2, distill=str(hires_run), epochs=2,
                   distill_weight=0.7)  # fmt: skip
-    a, b = _straight_and_resumed(cfg, tmp_path)
+    a, b = straight_and_resumed(cfg, tmp_path)
     sha = hashlib.sha256(hires_run.read_bytes()).hexdigest()
     assert a["distill"] == b["distill"] == {"path": str(hires_run), "sha256": sha}
     rows = a["history"]

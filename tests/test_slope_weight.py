@@ -151,3 +151,16 @@ def test_cli_flag(tiny_train_val, tmp_path: Path) -> None:
     assert rc == 0
     ckpt = torch.load(out / "last.pt", weights_only=True)
     assert ckpt["config"]["slope_weight"] == 2.5
+
+
+def test_a_roughness_only_dataset_is_refused(tiny_train_val, tmp_path: Path) -> None:
+    from hd_gym.dataset import generate_dataset
+
+    rough = generate_dataset(tmp_path / "rough", site="nightingale", frames=1, seed=1, size=64,
+                             extent_m=12.8, progress=False, renderer="raycast",
+                             mode="roughness_only")  # fmt: skip
+    cfg = TrainConfig(train_dirs=(str(rough),), val_dirs=(str(rough),), slope_weight=2.0,
+                      **{**FAST, "crop_size": None})  # fmt: skip
+    with pytest.raises(ValueError, match="needs slope & roughness labels"):
+        train(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -708,8 +708,17 @@ class Dataset:
         m = mode or self.mode
         if m not in MODES:
             raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")
-        suffix = "_label.png" if m == self.mode else f"_label_{m}.png"
-        return _read_png(self.path(k, ".png")), _read_png(self.path(k, suffix))
+        return _read_png(self.path(k, ".png")), _read_png(self.path(k, self._label_suffix(m)))
+
+    def label(self, index: int, mode: str | None = None) -> np.ndarray:
+        """Frame ``index``'s label of ``mode`` (default the dataset's), reading that file only."""
+        m = mode or self.mode
+        if m not in MODES:
+            raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")
+        return _read_png(self.path(self._frame(index), self._label_suffix(m)))
+
+    def _label_suffix(self, mode: str) -> str:
+        return "_label.png" if mode == self.mode else f"_label_{mode}.png"
 
     def _npz(self, k: int, *keys: str) -> tuple[np.ndarray, ...]:
         """The arrays ``keys`` of frame ``k``'s npz (DatasetFrameError when missing or bad)."""

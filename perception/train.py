@@ -496,7 +496,7 @@ class _Frames(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         if self.causes:
             image, label = self.ds.image_and_label(index, "slope_roughness")
-            _, rough = self.ds.image_and_label(index, "roughness_only")
+            rough = self.ds.label(index, "roughness_only")
             img = torch.from_numpy(image.astype(np.float32) / 255.0)[None]
             lab = torch.from_numpy(slope_alone_coded(label, rough).astype(np.int64))
         else:

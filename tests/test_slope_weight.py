@@ -164,3 +164,14 @@ def test_a_roughness_only_dataset_is_refused(tiny_train_val, tmp_path: Path) -> 
     with pytest.raises(ValueError, match="needs slope & roughness labels"):
         train(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_dataset_label_reads_one_label_as_the_whole_frame_holds_it(tiny_train_val) -> None:
+    ds = Dataset(tiny_train_val["train"])
+    for k in range(len(ds)):
+        whole = ds[k].labels
+        for mode in ("slope_roughness", "roughness_only"):
+            np.testing.assert_array_equal(ds.label(k, mode), whole[mode])
+        np.testing.assert_array_equal(ds.label(k), whole[ds.mode])
+    with pytest.raises(ValueError, match="unknown hazard mode"):
+        ds.label(0, "slope")

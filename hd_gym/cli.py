@@ -267,7 +267,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       aux_depth=args.aux_depth, aux_target=args.aux_target,
                       high_depth=args.high_depth, init=args.init,
                       distill=args.distill, distill_weight=args.distill_weight,
-                      slope_weight=args.slope_weight)  # fmt: skip
+                      slope_weight=args.slope_weight, aux_slope=args.aux_slope)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -436,6 +436,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.5,
         metavar="W",
         help="share of the main head's loss given to the teacher's predictions, in (0, 1]",
+    )
+    p.add_argument(
+        "--aux-slope",
+        type=float,
+        default=0.0,
+        metavar="WEIGHT",
+        help="weight of a training-only head that scores the safe pixels against those unsafe "
+        "by slope alone (the rough ones left out); the main head and inference are unchanged; "
+        "0: off",
     )
     p.add_argument(
         "--slope-weight",

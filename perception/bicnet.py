@@ -46,6 +46,7 @@ __all__ = [
     "MCDropout2d",
     "PrefixState",
     "cascade_loss",
+    "slope_alone_loss",
     "check_high_depth",
     "check_shifts",
     "check_views",
@@ -260,6 +261,7 @@ class BICNet(nn.Module):
         head: str = "official",
         condition: Sequence[str] = (),
         aux_depth: bool = False,
+        aux_slope: bool = False,
         high_depth: int = 0,
         views: int = 1,
         shifts: int = 1,
@@ -276,6 +278,8 @@ class BICNet(nn.Module):
         ``aux_depth``: a 1x1 head on the last features before the classifier predicts the
         frame's geometry (:mod:`perception.depth_target`) as a fourth training-mode output;
         training only, so inference, MC dropout and the logits are unchanged.
+        ``aux_slope``: a 1x1 head on the same features scores safe against unsafe by slope
+        alone (:func:`slope_alone_loss`) as the last training-mode output; training only too.
         ``high_depth``: beyond the paper, that many extra 3x3 conv + BN + ReLU layers (32
         channels) on the 1/4-resolution high branch, before its dropout site: a deeper reading
         of the finest image detail, in the deterministic prefix, so MC passes do not repeat it.
@@ -304,6 +308,7 @@ class BICNet(nn.Module):
         self.head = head
         self.condition = condition
         self.aux_depth = bool(aux_depth)
+        self.aux_slope = bool(aux_slope)
         self.views = check_views(views)
         self.shifts = check_shifts(shifts)
         self._mc = False
@@ -347,6 +352,8 @@ class BICNet(nn.Module):
             self.hires_cls = nn.Conv2d(64, num_classes, 1)
         if self.aux_depth:
             self.depth_head = nn.Conv2d(64 if head == "hires" else 128, 1, 1)
+        if self.aux_slope:
+            self.slope_head = nn.Conv2d(64 if head == "hires" else 128, 2, 1)
 
         self.dropout_sites: tuple[MCDropout2d, ...] = (
             self.drop_pool,
@@ -439,9 +446,10 @@ class BICNet(nn.Module):
             out = _resize(self.classifier(feats), (h // 4, w // 4))  # 1/4
         if self.training:
             assert aux8 is not None and aux16 is not None
-            if self.aux_depth:
-                return out, aux8, aux16, self.depth_head(feats)
-            return out, aux8, aux16
+            extra = (self.depth_head(feats),) if self.aux_depth else ()
+            if self.aux_slope:
+                extra += (self.slope_head(feats),)
+            return (out, aux8, aux16, *extra)
         return _resize(out, (h, w))
 
     def forward(self, x: Tensor) -> Tensor | tuple[Tensor, ...]:
@@ -560,6 +568,22 @@ def cascade_loss(
         pix = torch.where(coded, pix * slope_weight, pix)
         total = total + w * (ce * pix).sum() / pix.sum().clamp(min=1)
     return total
+
+
+def slope_alone_loss(logits: Tensor, labels: Tensor, ignore_index: int = 255) -> Tensor:
+    """Cross entropy of a two-class head (``logits`` (N, 2, h, w), upsampled to the labels as
+    inference upsamples) on the safe pixels (class 1) against those unsafe by slope alone
+    (:data:`perception.metrics.SLOPE_ALONE_LABEL`, class 0) of coded ``labels`` (N, H, W); the
+    pixels unsafe by roughness and the ignored ones do not count (0 when none is left)."""
+    if logits.shape[1] != 2:
+        raise ValueError(f"the slope-alone head needs 2-class logits, got {logits.shape[1]}")
+    up = _resize(logits.contiguous(), (labels.shape[-2], labels.shape[-1]))
+    target = torch.full_like(labels, ignore_index, dtype=torch.long)
+    target[labels == 1] = 1
+    target[labels == SLOPE_ALONE_LABEL] = 0
+    n = (target != ignore_index).sum()
+    ce = F.cross_entropy(up, target, ignore_index=ignore_index, reduction="sum")
+    return ce / n.clamp(min=1)
 
 
 def _soft_ce(out: Tensor, labels: Tensor, ignore_index: int) -> Tensor:

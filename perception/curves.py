@@ -49,6 +49,7 @@ LOG_COLUMNS = (
     "images_per_s",
     "train_depth_loss",
     "train_distill_loss",
+    "train_slope_loss",
 )
 
 # Figure layout (pixels): a title bar, 2 x 2 panels and a legend column on the right.

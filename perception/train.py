@@ -49,6 +49,7 @@ from perception.bicnet import (
     BICNet,
     cascade_loss,
     check_high_depth,
+    slope_alone_loss,
 )
 from perception.condition import (
     check_condition,
@@ -133,7 +134,11 @@ class TrainConfig:
     roughness labels, safe in the roughness-only ones, which every frame holds) counts in
     every head's loss (:func:`perception.bicnet.cascade_loss`); 1 (the default) weights every
     label pixel alike. Other than 1 it needs slope & roughness labels and the ``"full"`` or
-    ``"nearest"`` loss; validation is unweighted either way.
+    ``"nearest"`` loss; validation is unweighted either way. ``aux_slope``: the weight of a
+    training-only head on the last features that scores the safe pixels against those unsafe
+    by slope alone, the rough ones left out (:func:`perception.bicnet.slope_alone_loss`); the
+    main head's loss and inference are unchanged; 0 turns it off. It needs slope & roughness
+    labels too.
     """
 
     train_dirs: tuple[str, ...]
@@ -168,6 +173,7 @@ class TrainConfig:
     distill: str | None = None
     distill_weight: float = 0.5
     slope_weight: float = 1.0
+    aux_slope: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -198,9 +204,9 @@ class TrainConfig:
             raise ValueError(f"slope_weight must be a positive number, got {sw!r}")
         if sw != 1.0 and self.loss_resolution == "soft":
             raise ValueError("slope_weight needs loss_resolution 'full' or 'nearest', not 'soft'")
-        if sw != 1.0 and self.label_mode not in (None, "slope_roughness"):
+        if self.uses_causes and self.label_mode not in (None, "slope_roughness"):
             raise ValueError(
-                f"slope_weight weights the slope & roughness labels; label_mode "
+                f"slope_weight and aux_slope need the slope & roughness labels; label_mode "
                 f"{self.label_mode!r} has no pixels unsafe by slope alone"
             )
         w = self.distill_weight
@@ -228,7 +234,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be positive, got {v}")
-        for name in ("momentum", "weight_decay", "brightness", "gamma", "aux_depth"):
+        for name in ("momentum", "weight_decay", "brightness", "gamma", "aux_depth", "aux_slope"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be non-negative, got {v}")
@@ -240,6 +246,12 @@ class TrainConfig:
             int(self.crop_size) != self.crop_size or self.crop_size < 32 or self.crop_size % 32
         ):
             raise ValueError(f"crop_size must be a positive multiple of 32, got {self.crop_size}")
+
+    @property
+    def uses_causes(self) -> bool:
+        """Whether training reads each pixel's hazard cause (:attr:`slope_weight`,
+        :attr:`aux_slope`)."""
+        return self.slope_weight != 1.0 or self.aux_slope > 0
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form (lists for the directories), as stored in checkpoints."""
@@ -424,11 +436,13 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
                 f"dataset {ds.root} has {size} px images; BICNet needs multiples of 32"
                 + ("" if ds in val_ds else " (or set crop_size)")
             )
-    if cfg.slope_weight != 1.0 and cfg.label_mode is None:
+    if cfg.uses_causes and cfg.label_mode is None:
         for ds in train_ds:
             if ds.mode != "slope_roughness":
-                raise ValueError(f"slope_weight needs slope & roughness labels, but {ds.root} "
-                                 f"is a {ds.mode!r} dataset (or set label_mode)")  # fmt: skip
+                raise ValueError(
+                    f"slope_weight and aux_slope need slope & roughness labels, but {ds.root} "
+                    f"is a {ds.mode!r} dataset (or set label_mode)"
+                )
     if cfg.crop_size is None and len({int(d.manifest["size"]) for d in train_ds}) > 1:
         raise ValueError("the training datasets differ in image size: set crop_size")
     return train_ds, val_ds
@@ -521,7 +535,7 @@ def _torch_data(ds: Dataset, cfg: TrainConfig, *, training: bool = False) -> Any
     """The torch dataset training (``training``) and validation read: (image, label) pairs, or
     :class:`_Frames`' dicts when the run has conditions or (in training) a geometry target."""
     depth = cfg.aux_target if training and cfg.aux_depth > 0 else None
-    causes = training and cfg.slope_weight != 1.0
+    causes = training and cfg.uses_causes
     if cfg.condition or depth or causes:
         return _Frames(ds, cfg.condition, cfg.label_mode, depth, causes)
     return ds.as_torch(mode=cfg.label_mode)
@@ -542,6 +556,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         "head": model.head,
         **({"condition": list(model.condition)} if model.condition else {}),
         **({"aux_depth": True} if model.aux_depth else {}),
+        **({"aux_slope": True} if model.aux_slope else {}),
         **({"high_depth": model.high_depth} if model.high_depth else {}),
         **({"views": model.views} if model.views != 1 else {}),
         **({"shifts": model.shifts} if model.shifts != 1 else {}),
@@ -947,7 +962,7 @@ def _train(
     channels = 1 + plane_count(cfg.condition)
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
                    condition=cfg.condition, aux_depth=cfg.aux_depth > 0,
-                   high_depth=cfg.high_depth)  # fmt: skip
+                   aux_slope=cfg.aux_slope > 0, high_depth=cfg.high_depth)  # fmt: skip
     init = None
     if cfg.init is not None and ckpt is None:
         init = init_from(model, cfg.init).to_dict()
@@ -1005,7 +1020,7 @@ def _train(
             order = torch.randperm(n_train, generator=shuffle).tolist()
             aug = _generator(cfg.seed, epoch, _STREAM_AUGMENT)
             torch.manual_seed(_seed(cfg.seed, epoch, _STREAM_DROPOUT))
-            loss_sum, depth_sum, distill_sum, seen = 0.0, 0.0, 0.0, 0
+            loss_sum, depth_sum, distill_sum, slope_sum, seen = 0.0, 0.0, 0.0, 0.0, 0
             bar = tqdm(
                 _batches(data, order, batch, cfg.num_workers),
                 total=steps,
@@ -1048,6 +1063,10 @@ def _train(
                     d_loss = depth_loss(outputs[3], tgt.to(dev, non_blocking=True))
                     total = total + cfg.aux_depth * d_loss
                     depth_sum += float(d_loss.detach()) * img.shape[0]
+                if cfg.aux_slope > 0:
+                    s_loss = slope_alone_loss(outputs[-1], lab)
+                    total = total + cfg.aux_slope * s_loss
+                    slope_sum += float(s_loss.detach()) * img.shape[0]
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()
                 optimizer.step()
@@ -1062,6 +1081,8 @@ def _train(
                 row["train_depth_loss"] = depth_sum / max(seen, 1)
             if teacher is not None:
                 row["train_distill_loss"] = distill_sum / max(seen, 1)
+            if cfg.aux_slope > 0:
+                row["train_slope_loss"] = slope_sum / max(seen, 1)
             row.update(_validate(model, val_ds, batch, dev, cfg))
             row["lr"] = float(optimizer.param_groups[0]["lr"])
             row["seconds"] = time.perf_counter() - t0

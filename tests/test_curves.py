@@ -61,6 +61,7 @@ def _log(
             "images_per_s": 15.0 + e,
             "train_depth_loss": math.nan,  # a run without the auxiliary loss
             "train_distill_loss": math.nan,  # nor a teacher
+            "train_slope_loss": math.nan,  # nor a slope-alone head
         }
         lines.append(",".join(f"{row[c]:.6g}" for c in cols))
     (run / "log.csv").write_text("\n".join(lines) + "\n")

@@ -1,5 +1,6 @@
-"""A loss weighted toward the pixels unsafe by slope alone (``TrainConfig.slope_weight``):
-the coded labels, the weighted cross entropy against a per-pixel loop, and the training path."""
+"""A loss weighted toward the pixels unsafe by slope alone (``TrainConfig.slope_weight``) and a
+training-only head for them (``aux_slope``): the coded labels, both losses against per-pixel
+loops, and the training path."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ import torch.nn.functional as F
 
 from hd_gym.cli import main
 from hd_gym.dataset import Dataset
-from perception.bicnet import CASCADE_WEIGHTS, cascade_loss
+from perception.bicnet import CASCADE_WEIGHTS, BICNet, cascade_loss, slope_alone_loss
 from perception.metrics import SLOPE_ALONE_LABEL, slope_alone_coded
-from perception.train import TrainConfig, _torch_data, train
+from perception.train import TrainConfig, _torch_data, load_checkpoint, train
 from tests._train_runs import straight_and_resumed
 
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5,
@@ -161,7 +162,7 @@ def test_a_roughness_only_dataset_is_refused(tiny_train_val, tmp_path: Path) -> 
                              mode="roughness_only")  # fmt: skip
     cfg = TrainConfig(train_dirs=(str(rough),), val_dirs=(str(rough),), slope_weight=2.0,
                       **{**FAST, "crop_size": None})  # fmt: skip
-    with pytest.raises(ValueError, match="needs slope & roughness labels"):
+    with pytest.raises(ValueError, match="need slope & roughness labels"):
         train(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "last.pt").exists()
 
@@ -175,3 +176,53 @@ def test_dataset_label_reads_one_label_as_the_whole_frame_holds_it(tiny_train_va
         np.testing.assert_array_equal(ds.label(k), whole[ds.mode])
     with pytest.raises(ValueError, match="unknown hazard mode"):
         ds.label(0, "slope")
+
+
+def test_slope_alone_loss_against_a_pixel_loop() -> None:
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 2, 4, 4, generator=g)
+    labels = torch.randint(0, 3, (2, 13, 13), generator=g)
+    labels[torch.rand(2, 13, 13, generator=g) < 0.1] = 255
+    up = F.interpolate(logits.double(), size=(13, 13), mode="bilinear", align_corners=True)
+    num = den = 0.0
+    for i, y, x in np.ndindex(2, 13, 13):
+        c = int(labels[i, y, x])
+        if c not in (1, SLOPE_ALONE_LABEL):  # rough-unsafe (0) and ignored pixels: left out
+            continue
+        z = up[i, :, y, x].tolist()
+        num += math.log(sum(math.exp(v) for v in z)) - z[1 if c == 1 else 0]
+        den += 1
+    got = float(slope_alone_loss(logits, labels))
+    assert got == pytest.approx(num / den, rel=1e-5)
+    assert float(slope_alone_loss(logits, torch.zeros(2, 13, 13, dtype=torch.long))) == 0.0
+
+
+def test_aux_slope_head_is_training_only(tiny_train_val, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    with_head = BICNet(dropout=0.2, head="hires", aux_slope=True)
+    plain = BICNet(dropout=0.2, head="hires")
+    x = torch.rand(2, 1, 64, 64)
+    with_head.train()
+    outs = with_head(x)
+    assert len(outs) == 4 and outs[3].shape == (2, 2, 16, 16)
+    # the same weights and batch-norm statistics, without the head
+    state = {k: v for k, v in with_head.state_dict().items() if not k.startswith("slope_head")}
+    plain.load_state_dict(state)
+    with_head.eval(), plain.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(with_head(x), plain(x), rtol=0, atol=0)
+    # a run with the head: logged, recorded, resumed exactly; its loss changes the weights
+    cfg = _config(tiny_train_val, head="hires", dropout=0.2, epochs=2, aux_slope=0.5)
+    a, _ = straight_and_resumed(cfg, tmp_path)
+    assert a["arch"]["aux_slope"] is True and a["config"]["aux_slope"] == 0.5
+    assert all(0.0 < r["train_slope_loss"] < 5.0 for r in a["history"])
+    train(_config(tiny_train_val, head="hires", dropout=0.2, epochs=2), tmp_path / "plain",
+          progress=False)  # fmt: skip
+    c = torch.load(tmp_path / "plain" / "last.pt", weights_only=True)
+    assert not torch.equal(a["model"]["hires_cls.weight"], c["model"]["hires_cls.weight"])
+    model, _ = load_checkpoint(tmp_path / "straight" / "last.pt")
+    assert model.aux_slope and not model.training
+    with pytest.raises(ValueError, match="aux_slope"):
+        _config(tiny_train_val, aux_slope=-1.0)
+    with pytest.raises(ValueError, match="no pixels unsafe by slope alone"):
+        _config(tiny_train_val, aux_slope=1.0, label_mode="roughness_only")

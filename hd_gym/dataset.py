@@ -705,20 +705,18 @@ class Dataset:
         """Frame ``index``'s image and the label of ``mode`` (default the dataset's), reading
         those two files only (what training needs; ``self[index]`` reads every file)."""
         k = self._frame(index)
-        m = mode or self.mode
-        if m not in MODES:
-            raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")
-        return _read_png(self.path(k, ".png")), _read_png(self.path(k, self._label_suffix(m)))
+        return _read_png(self.path(k, ".png")), _read_png(self._label_path(k, mode))
 
     def label(self, index: int, mode: str | None = None) -> np.ndarray:
         """Frame ``index``'s label of ``mode`` (default the dataset's), reading that file only."""
+        return _read_png(self._label_path(self._frame(index), mode))
+
+    def _label_path(self, k: int, mode: str | None) -> Path:
+        """The label file of frame ``k`` for ``mode`` (default the dataset's; checked)."""
         m = mode or self.mode
         if m not in MODES:
             raise ValueError(f"unknown hazard mode {m!r}; choose one of {', '.join(MODES)}")
-        return _read_png(self.path(self._frame(index), self._label_suffix(m)))
-
-    def _label_suffix(self, mode: str) -> str:
-        return "_label.png" if mode == self.mode else f"_label_{mode}.png"
+        return self.path(k, "_label.png" if m == self.mode else f"_label_{m}.png")
 
     def _npz(self, k: int, *keys: str) -> tuple[np.ndarray, ...]:
         """The arrays ``keys`` of frame ``k``'s npz (DatasetFrameError when missing or bad)."""

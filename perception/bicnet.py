@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from perception.condition import check_condition, plane_count
-from perception.metrics import SLOPE_ALONE_LABEL, UNSAFE_LABEL
+from perception.metrics import SAFE_LABEL, SLOPE_ALONE_LABEL, UNSAFE_LABEL
 
 __all__ = [
     "BICNet",
@@ -579,8 +579,8 @@ def slope_alone_loss(logits: Tensor, labels: Tensor, ignore_index: int = 255) ->
         raise ValueError(f"the slope-alone head needs 2-class logits, got {logits.shape[1]}")
     up = _resize(logits.contiguous(), (labels.shape[-2], labels.shape[-1]))
     target = torch.full_like(labels, ignore_index, dtype=torch.long)
-    target[labels == 1] = 1
-    target[labels == SLOPE_ALONE_LABEL] = 0
+    target[labels == SAFE_LABEL] = SAFE_LABEL
+    target[labels == SLOPE_ALONE_LABEL] = UNSAFE_LABEL
     n = (target != ignore_index).sum()
     ce = F.cross_entropy(up, target, ignore_index=ignore_index, reduction="sum")
     return ce / n.clamp(min=1)

@@ -39,13 +39,10 @@ from perception.bicnet import BICNet
 from perception.calibration import PrecisionCoverage, precision_coverage, precision_coverage_png
 from perception.condition import model_input
 from perception.mc import LN2, mc_predict, screen
-from perception.metrics import (  # noqa: F401 - the causes are evaluate's API too
+from perception.metrics import (
     CAUSES,
     IGNORE_LABEL,
-    ROUGH,
     SAFE,
-    SLOPE_ONLY,
-    UNKNOWN,
     SafetyCounts,
     auroc,
     error_detection_auroc,
@@ -315,7 +312,8 @@ def evaluate(
 
     Where the slope & roughness labels are scored and every frame holds its roughness-only
     labels too, ``extra["by_cause"]`` splits the sampled pixels by what made them unsafe
-    (:func:`label_causes`, :func:`_by_cause`): ``safe``, ``roughness`` and ``slope_only``.
+    (:func:`perception.metrics.label_causes`, :func:`_by_cause`): ``safe``, ``roughness`` and
+    ``slope_only``.
     """
     if not math.isfinite(threshold) or not 0.0 <= threshold <= LN2 + 1e-6:
         raise ValueError(f"threshold must be an entropy in [0, ln 2] nats, got {threshold}")

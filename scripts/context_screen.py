@@ -5,7 +5,7 @@ GSDs: four times the ground) is read twice: whole, and as its centre crop (half 
 training frames' size, aligned with the logit grid). Both are scored on the same labelled
 pixels of the centre (seeded, rng 0) with the same MC masks (frame ``k`` seeded with ``k``),
 so the difference is the context alone. Reported: the AUROC of P(safe) for the safe label,
-pooled, and per hazard cause (:func:`perception.evaluate.label_causes`: unsafe by roughness,
+pooled, and per hazard cause (:func:`perception.metrics.label_causes`: unsafe by roughness,
 unsafe by slope alone, each against the safe pixels), with the whole frame's gain over the
 crop and a 95 % bootstrap interval over scenes (paired)::
 
@@ -32,9 +32,15 @@ from tqdm import tqdm
 from hd_gym.dataset import Dataset
 from hd_gym.files import write_atomic
 from perception.condition import model_input
-from perception.evaluate import CAUSES, SAFE, label_causes
 from perception.mc import mc_predict
-from perception.metrics import IGNORE_LABEL, auroc, auroc_difference_interval
+from perception.metrics import (
+    CAUSES,
+    IGNORE_LABEL,
+    SAFE,
+    auroc,
+    auroc_difference_interval,
+    label_causes,
+)
 from perception.train import load_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

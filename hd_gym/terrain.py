@@ -53,6 +53,8 @@ __all__ = [
     "SITES",
     "SitePreset",
     "TerrainLayers",
+    "cobble_field",
+    "cobble_heights",
     "crater_profile",
     "dem_to_mesh",
     "export_mesh",
@@ -107,6 +109,12 @@ class SitePreset:
       of 0.5-2.5 cycles per semi-axis on boulders spanning >= 3 cells (less faceted faces);
       ``boulder_stack_fraction`` (0 = off) the share of boulders that rest on the surface
       already stamped beneath their centre (larger boulders) instead of on the fines.
+    * cobbles (0 = off, in every preset): ``cobble_relief_m`` turns the ground outside the
+      ponds into a pavement of touching cobbles, the cells of a Voronoi tessellation of
+      Poisson centres ``cobble_size_m`` apart on average, each a dome rising from 0 on its
+      cell's edges to its own height (``cobble_relief_m`` times a lognormal of log-sd
+      ``cobble_relief_sigma``) at ``cobble_size_m / 2`` from them: crevices between rounded
+      clasts, under the boulders.
     * albedo (relative normal albedo, mean ~1; the shading only, drawn from its own random
       stream, so no value changes the elevation or a label): each boulder lognormal with
       ``albedo_boulder_sigma``, a share ``albedo_bright_fraction`` of them brighter by
@@ -165,6 +173,9 @@ class SitePreset:
     embedding_d_m: float = 0.6
     boulder_knob_amp: float = 0.0
     boulder_stack_fraction: float = 0.0
+    cobble_relief_m: float = 0.0
+    cobble_size_m: float = 0.25
+    cobble_relief_sigma: float = 0.3
     albedo_boulder_sigma: float = 0.3
     albedo_bright_fraction: float = 0.06
     albedo_bright_factor: float = 1.6
@@ -413,6 +424,9 @@ def _validated(p: SitePreset) -> SitePreset:
     need(0 <= q.boulder_knob_amp <= 0.5, "boulder_knob_amp must be in [0, 0.5]")
     need(0.0 <= q.boulder_stack_fraction <= 1.0, "boulder_stack_fraction must be in [0, 1]")
     need(q.embedding_d_m >= 0, "embedding_d_m must be >= 0 (0 disables embedding)")
+    need(0.0 <= q.cobble_relief_m <= 1.0, "cobble_relief_m must be in [0, 1] metres (0 = off)")
+    need(q.cobble_size_m > 0, "cobble_size_m must be > 0 (a spacing in metres)")
+    need(q.cobble_relief_sigma >= 0, "cobble_relief_sigma must be >= 0")
     need(q.albedo_boulder_sigma >= 0, "albedo_boulder_sigma must be >= 0")
     need(0.0 <= q.albedo_bright_fraction <= 1.0, "albedo_bright_fraction must be in [0, 1]")
     need(q.albedo_bright_factor > 0, "albedo_bright_factor must be > 0")
@@ -726,6 +740,65 @@ def _regolith(
     s2 = _scale_to(gravel, res, _GRAVEL_HURST, p.gravel_rms_m, 0.05)
     fine = high * s1 + gravel * s2
     return full * s1 + gravel * s2, fine
+
+
+_COBBLE_NEIGHBOURS = 8  # centres searched for a cell's nearest Voronoi edge
+
+
+def cobble_field(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    res: float,
+    x0: float,
+    y0: float,
+    size_m: float,
+    relief_m: float,
+    relief_sigma: float,
+) -> tuple[np.ndarray, int]:
+    """A pavement of touching domed cobbles over the grid, and the number of cobbles.
+
+    Centres are Poisson, one per ``size_m``^2 on average, over the grid and a margin of two
+    spacings; each cobble's height ``H_i = relief_m * lognormal(0, relief_sigma)``. The
+    heights are :func:`cobble_heights`."""
+    h, w = shape
+    margin = 2.0 * size_m
+    lo_x, hi_x = x0 - margin, x0 + (w - 1) * res + margin
+    lo_y, hi_y = y0 - margin, y0 + (h - 1) * res + margin
+    n = max(int(rng.poisson((hi_x - lo_x) * (hi_y - lo_y) / size_m**2)), _COBBLE_NEIGHBOURS)
+    centres = np.column_stack([rng.uniform(lo_x, hi_x, n), rng.uniform(lo_y, hi_y, n)])
+    tops = relief_m * np.exp(rng.normal(0.0, relief_sigma, n))
+    xs = x0 + np.arange(w) * res
+    ys = y0 + np.arange(h) * res
+    return cobble_heights(centres, tops, xs, ys, size_m), n
+
+
+def cobble_heights(
+    centres: np.ndarray, tops: np.ndarray, xs: np.ndarray, ys: np.ndarray, size_m: float
+) -> np.ndarray:
+    """Domes over the Voronoi cells of ``centres`` (N, 2), sampled at the grid ``xs`` x ``ys``.
+
+    A point of centre ``i``'s cell at distance ``e`` from the cell's edge (the nearest
+    bisector with another centre, among the nearest ``_COBBLE_NEIGHBOURS``) is at height
+    ``tops[i] * s (2 - s)``, ``s = min(e / (size_m / 2), 1)``: 0 on every edge, rising with
+    slope ``4 tops[i] / size_m`` and flat from ``size_m / 2`` inwards. Returns (len(ys),
+    len(xs))."""
+    from scipy.spatial import cKDTree
+
+    pts = np.column_stack([np.tile(xs, ys.size), np.repeat(ys, xs.size)])
+    k = min(_COBBLE_NEIGHBOURS, centres.shape[0])
+    _, idx = cKDTree(centres).query(pts, k=k)
+    own = centres[idx[:, 0]]
+    d_own = np.sum((pts - own) ** 2, axis=1)
+    edge = np.full(pts.shape[0], np.inf)
+    for j in range(1, k):
+        other = centres[idx[:, j]]
+        sep = np.sqrt(np.sum((other - own) ** 2, axis=1))
+        d_other = np.sum((pts - other) ** 2, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.where(sep > 0, (d_other - d_own) / (2.0 * sep), np.inf)
+        edge = np.minimum(edge, e)
+    s = np.minimum(edge / (0.5 * size_m), 1.0)
+    return (tops[idx[:, 0]] * s * (2.0 - s)).reshape(ys.size, xs.size)
 
 
 def _pond_mask(
@@ -1122,6 +1195,20 @@ def generate_layers(
         damp = _POND_HIGH_DAMP * pond * fine
         regolith -= damp
         ground -= damp
+    n_cobbles = 0
+    if preset.cobble_relief_m > 0:  # its own stream, drawn last: off, nothing else changes
+        rng_cobble = np.random.default_rng(int(master.integers(0, 2**63 - 1)))
+        cob, n_cobbles = cobble_field(
+            rng_cobble,
+            shape,
+            res,
+            x0,
+            y0,
+            preset.cobble_size_m,
+            preset.cobble_relief_m,
+            preset.cobble_relief_sigma,
+        )
+        ground += cob * (1.0 - pond)  # the ponds' fines fill the crevices
 
     # 3. boulders (+ surface texture)
     def pond_at(px: np.ndarray, py: np.ndarray) -> np.ndarray:
@@ -1197,6 +1284,8 @@ def generate_layers(
         "host_crater_center": [host[0], host[1]],
         "site_index": int(site_index),
     }
+    if n_cobbles:
+        meta["n_cobbles"] = int(n_cobbles)
     dem = DEM(
         elevation=elevation,
         resolution=res,

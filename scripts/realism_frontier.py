@@ -112,6 +112,16 @@ LADDER |= {
         )  # fmt: skip
         for sig in (0.3, 0.6)
     },
+    # a pavement of touching domed cobbles outside the ponds (crevices that shadow), at the
+    # presets' boulders: relief in cm, spacing in cm
+    **{
+        f"cobbles{int(round(rel * 100))}-{int(round(size * 100))}": {
+            "cobble_relief_m": rel,
+            "cobble_size_m": size,
+        }
+        for rel in (0.03, 0.05)
+        for size in (0.25, 0.4)
+    },
     # the densest boulders with the ponds kept: how much of the safe ground the ponds hold
     "sfd2.9-emb0.2-x2": {
         "boulder_sfd_index_small": 2.9,

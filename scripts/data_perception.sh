@@ -22,6 +22,8 @@
 # seeds differ by what a training seed moves, and may be pooled.
 # SLOPE_WEIGHT=W counts each pixel unsafe by slope alone W times in the loss (bennu-hd train
 # --slope-weight), into OUT ..._slopew$W; validation and selection stay unweighted.
+# AUX_SLOPE=W adds the training-only head that scores safe against slope-alone pixels
+# (bennu-hd train --aux-slope W), into OUT ..._auxslope$W; inference is unchanged.
 # CONDITION=NAMES (comma-separated, e.g. sun,up) feeds those per-frame values as input planes
 # (perception.condition: the sun and gravity directions in the camera frame), into OUT
 # ..._cond_<names joined by _>; everything else as the unconditioned run.
@@ -75,16 +77,21 @@ if [ -n "$CONDITION" ]; then
     suffix="${suffix}_cond_${CONDITION//,/_}" head_env="$head_env CONDITION=$CONDITION"
     train_args+=(--condition "$CONDITION")
 fi
-SLOPE_WEIGHT=${SLOPE_WEIGHT:-1}
-if [ "$SLOPE_WEIGHT" != 1 ]; then
-    if ! [[ "$SLOPE_WEIGHT" =~ ^[0-9]+(\.[0-9]+)?$ ]] || [ "$MODE" != slope_roughness ]; then
-        echo "SLOPE_WEIGHT must be a positive number and needs MODE=slope_roughness, got" \
-            "SLOPE_WEIGHT=$SLOPE_WEIGHT MODE=$MODE" >&2
+# NAME=VALUE, VALUE a positive number other than OFF: passes FLAG VALUE to training and names
+# the run ..._TAG$VALUE; both options need the slope & roughness labels
+number_option() {  # NAME VALUE OFF FLAG TAG
+    local name=$1 value=$2 off=$3 flag=$4 tag=$5
+    [ "$value" = "$off" ] && return 0
+    if ! [[ "$value" =~ ^[0-9]+(\.[0-9]+)?$ ]] || [ "$MODE" != slope_roughness ]; then
+        echo "$name must be a positive number and needs MODE=slope_roughness, got" \
+            "$name=$value MODE=$MODE" >&2
         exit 2
     fi
-    suffix="${suffix}_slopew$SLOPE_WEIGHT" head_env="$head_env SLOPE_WEIGHT=$SLOPE_WEIGHT"
-    train_args+=(--slope-weight "$SLOPE_WEIGHT")
-fi
+    suffix="${suffix}_$tag$value" head_env="$head_env $name=$value"
+    train_args+=("$flag" "$value")
+}
+number_option SLOPE_WEIGHT "${SLOPE_WEIGHT:-1}" 1 --slope-weight slopew
+number_option AUX_SLOPE "${AUX_SLOPE:-0}" 0 --aux-slope auxslope
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}
 frames=$((240 * FACTOR))

@@ -786,7 +786,7 @@ def cobble_heights(
 
     pts = np.column_stack([np.tile(xs, ys.size), np.repeat(ys, xs.size)])
     k = min(_COBBLE_NEIGHBOURS, centres.shape[0])
-    _, idx = cKDTree(centres).query(pts, k=k)
+    _, idx = cKDTree(centres).query(pts, k=k, workers=-1)  # each point alone: deterministic
     own = centres[idx[:, 0]]
     d_own = np.sum((pts - own) ** 2, axis=1)
     edge = np.full(pts.shape[0], np.inf)

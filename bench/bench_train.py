@@ -19,6 +19,7 @@ image with both labels coded as a slope-weighted run reads them (``Dataset.label
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 from pathlib import Path
@@ -110,8 +111,8 @@ def main() -> None:
             weights = (
                 (1.0,) if args.slope_weight is None or res == "soft" else (1.0, args.slope_weight)
             )
-            for comp, sw in [(c, w) for c in ((False, True) if args.compile else (False,))
-                             for w in weights]:  # fmt: skip
+            compiles = (False, True) if args.compile else (False,)
+            for comp, sw in itertools.product(compiles, weights):
                 s, first = step_seconds(args.size, args.batch, args.steps, res, cl, args.head,
                                         args.dropout, comp, sw)  # fmt: skip
                 base = base or s

@@ -1113,8 +1113,9 @@ def _tilt_gradient(tilt_deg: float, azimuth_deg: float) -> np.ndarray:
 class TerrainLayers:
     """The DEM and its components, all (H, W) in metres unless noted.
 
-    ``regolith`` (fBm + gravel, pond-damped), ``craters`` (crater relief), ``ground =
-    regolith + craters``, ``boulders`` (height of the boulder surface above ``ground``, 0
+    ``regolith`` (fBm + gravel, pond-damped), ``craters`` (crater relief), ``cobbles`` (the
+    cobble pavement outside the ponds, 0 where off), ``ground = regolith + craters +
+    cobbles``, ``boulders`` (height of the boulder surface above ``ground``, 0
     where none), ``label`` (int32 row of ``boulder_params`` of the boulder that forms the
     surface, -1 for regolith), ``pond`` (0..1 pond mask), ``tilt`` (the plane added),
     ``albedo`` (float32 relative normal albedo, ~1, for renderers and hillshades),
@@ -1132,6 +1133,7 @@ class TerrainLayers:
     tilt: np.ndarray
     albedo: np.ndarray
     boulder_params: np.ndarray
+    cobbles: np.ndarray
 
 
 def _check_grid(extent_m: Any, resolution_m: Any) -> tuple[int, float]:
@@ -1195,7 +1197,7 @@ def generate_layers(
         damp = _POND_HIGH_DAMP * pond * fine
         regolith -= damp
         ground -= damp
-    n_cobbles = 0
+    n_cobbles, cobbles = 0, np.zeros(shape)
     if preset.cobble_relief_m > 0:  # its own stream, drawn last: off, nothing else changes
         rng_cobble = np.random.default_rng(int(master.integers(0, 2**63 - 1)))
         cob, n_cobbles = cobble_field(
@@ -1208,7 +1210,8 @@ def generate_layers(
             preset.cobble_relief_m,
             preset.cobble_relief_sigma,
         )
-        ground += cob * (1.0 - pond)  # the ponds' fines fill the crevices
+        cobbles = cob * (1.0 - pond)  # the ponds' fines fill the crevices
+        ground += cobbles
 
     # 3. boulders (+ surface texture)
     def pond_at(px: np.ndarray, py: np.ndarray) -> np.ndarray:
@@ -1310,6 +1313,7 @@ def generate_layers(
         tilt=tilt,
         albedo=albedo.astype(np.float32),
         boulder_params=basic,
+        cobbles=cobbles,
     )
 
 

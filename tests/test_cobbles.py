@@ -82,6 +82,8 @@ def test_cobbles_change_only_the_ground_outside_the_ponds() -> None:
     assert np.array_equal(plain.albedo[same], on.albedo[same])
     assert plain.dem.meta["n_boulders"] == on.dem.meta["n_boulders"]
     rise = on.ground - plain.ground
+    assert not plain.cobbles.any()
+    np.testing.assert_allclose(on.ground, on.regolith + on.craters + on.cobbles, atol=1e-12)
     assert rise.min() >= 0 and rise.max() <= 0.03 * np.exp(6 * 0.3)
     assert (rise[plain.pond >= 1.0] == 0).all()
     assert (rise[plain.pond == 0.0] > 0).mean() > 0.5

@@ -267,7 +267,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       aux_depth=args.aux_depth, aux_target=args.aux_target,
                       high_depth=args.high_depth, init=args.init,
                       distill=args.distill, distill_weight=args.distill_weight,
-                      slope_weight=args.slope_weight, aux_slope=args.aux_slope)  # fmt: skip
+                      slope_weight=args.slope_weight, aux_slope=args.aux_slope,
+                      factored=args.factored)  # fmt: skip
     best = train(cfg, args.out, resume=args.resume, stop_after=args.stop_after)
     print(f"wrote {args.out}/log.csv, last.pt and {best.name}")
     return 0
@@ -445,6 +446,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="weight of a training-only head that scores the safe pixels against those unsafe "
         "by slope alone (the rough ones left out); the main head and inference are unchanged; "
         "0: off",
+    )
+    p.add_argument(
+        "--factored",
+        action="store_true",
+        help="the main head predicts P(not rough) and P(not steep | not rough), P(safe) their "
+        "product, trained on each pixel's hazard cause (needs the full loss and slope & "
+        "roughness labels); inference reads P(safe) as before",
     )
     p.add_argument(
         "--slope-weight",

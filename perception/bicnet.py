@@ -262,6 +262,7 @@ class BICNet(nn.Module):
         condition: Sequence[str] = (),
         aux_depth: bool = False,
         aux_slope: bool = False,
+        factored: bool = False,
         high_depth: int = 0,
         views: int = 1,
         shifts: int = 1,
@@ -280,6 +281,11 @@ class BICNet(nn.Module):
         training only, so inference, MC dropout and the logits are unchanged.
         ``aux_slope``: a 1x1 head on the same features scores safe against unsafe by slope
         alone (:func:`slope_alone_loss`) as the last training-mode output; training only too.
+        ``factored``: beyond the paper, the main head's two channels are read as the logits
+        ``(a, b)`` of P(not rough) and P(not steep | not rough), so that P(safe) =
+        sigmoid(a) sigmoid(b) (:func:`factored_loss`); training mode returns ``(a, b)``, eval
+        and MC mode the 2-class logits ``(log(1 - P), log P)`` (:func:`factored_logits`), so
+        inference, MC dropout and every reader of P(safe) are unchanged. 2 classes only.
         ``high_depth``: beyond the paper, that many extra 3x3 conv + BN + ReLU layers (32
         channels) on the 1/4-resolution high branch, before its dropout site: a deeper reading
         of the finest image detail, in the deterministic prefix, so MC passes do not repeat it.
@@ -309,6 +315,9 @@ class BICNet(nn.Module):
         self.condition = condition
         self.aux_depth = bool(aux_depth)
         self.aux_slope = bool(aux_slope)
+        self.factored = bool(factored)
+        if self.factored and num_classes != 2:
+            raise ValueError(f"the factored output needs 2 classes, got num_classes={num_classes}")
         self.views = check_views(views)
         self.shifts = check_shifts(shifts)
         self._mc = False
@@ -450,7 +459,8 @@ class BICNet(nn.Module):
             if self.aux_slope:
                 extra += (self.slope_head(feats),)
             return (out, aux8, aux16, *extra)
-        return _resize(out, (h, w))
+        out = _resize(out, (h, w))
+        return factored_logits(out) if self.factored else out
 
     def forward(self, x: Tensor) -> Tensor | tuple[Tensor, ...]:
         """``remainder(prefix(x))``: cascade logits in training mode, full-res logits otherwise."""
@@ -502,6 +512,36 @@ def mc_dropout(model: BICNet) -> Iterator[BICNet]:
         for m, mode in modes:
             m.training = mode
         model._mc = was_mc
+
+
+def factored_logits(ab: Tensor) -> Tensor:
+    """The 2-class logits ``(log(1 - P), log P)`` of P(safe) = sigmoid(a) sigmoid(b) for the
+    factored head's ``(a, b)`` channels (N, 2, ...): their softmax is ``(1 - P, P)`` exactly."""
+    if ab.shape[1] != 2:
+        raise ValueError(f"the factored output needs 2 channels (a, b), got {ab.shape[1]}")
+    log_p = F.logsigmoid(ab[:, 0:1]) + F.logsigmoid(ab[:, 1:2])
+    # log(1 - P) = log(-expm1(log P)); P < 1 always, kept off 1 for float rounding
+    log_q = torch.log(-torch.expm1(log_p.clamp(max=-1e-7)))
+    return torch.cat([log_q, log_p], dim=1)
+
+
+def factored_loss(ab: Tensor, labels: Tensor, ignore_index: int = 255) -> Tensor:
+    """Negative log likelihood of each labelled pixel's outcome under the factored head: rough
+    (unsafe by roughness, with or without slope) with 1 - sigmoid(a), unsafe by slope alone
+    (:data:`perception.metrics.SLOPE_ALONE_LABEL`) with sigmoid(a) (1 - sigmoid(b)), safe with
+    sigmoid(a) sigmoid(b); ``ab`` (N, 2, h, w) upsampled to the coded ``labels`` (N, H, W) as
+    inference upsamples, every labelled pixel counted once (0 when none is)."""
+    if ab.shape[1] != 2:
+        raise ValueError(f"the factored output needs 2 channels (a, b), got {ab.shape[1]}")
+    up = _resize(ab.contiguous(), (labels.shape[-2], labels.shape[-1])).float()
+    valid = labels != ignore_index
+    not_rough = (labels == SAFE_LABEL) | (labels == SLOPE_ALONE_LABEL)
+    safe = (labels == SAFE_LABEL).to(up.dtype)
+    a, b = up[:, 0], up[:, 1]
+    bce_a = F.binary_cross_entropy_with_logits(a, not_rough.to(up.dtype), reduction="none")
+    bce_b = F.binary_cross_entropy_with_logits(b, safe, reduction="none")
+    nll = torch.where(valid, bce_a, 0.0) + torch.where(valid & not_rough, bce_b, 0.0)
+    return nll.sum() / valid.sum().clamp(min=1)
 
 
 def cascade_loss(

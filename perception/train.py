@@ -49,6 +49,7 @@ from perception.bicnet import (
     BICNet,
     cascade_loss,
     check_high_depth,
+    factored_loss,
     slope_alone_loss,
 )
 from perception.condition import (
@@ -138,7 +139,11 @@ class TrainConfig:
     training-only head on the last features that scores the safe pixels against those unsafe
     by slope alone, the rough ones left out (:func:`perception.bicnet.slope_alone_loss`); the
     main head's loss and inference are unchanged; 0 turns it off. It needs slope & roughness
-    labels too.
+    labels too. ``factored``: the main head predicts P(not rough) and P(not steep | not rough)
+    and is trained on the likelihood of each pixel's cause (:func:`perception.bicnet.
+    factored_loss`); P(safe) is their product and inference is unchanged otherwise
+    (:class:`perception.bicnet.BICNet`). It needs slope & roughness labels and the ``"full"``
+    loss, and combines with neither ``slope_weight`` nor ``distill``.
     """
 
     train_dirs: tuple[str, ...]
@@ -174,6 +179,7 @@ class TrainConfig:
     distill_weight: float = 0.5
     slope_weight: float = 1.0
     aux_slope: float = 0.0
+    factored: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "condition", check_condition(self.condition))
@@ -204,10 +210,16 @@ class TrainConfig:
             raise ValueError(f"slope_weight must be a positive number, got {sw!r}")
         if sw != 1.0 and self.loss_resolution == "soft":
             raise ValueError("slope_weight needs loss_resolution 'full' or 'nearest', not 'soft'")
+        if self.factored:
+            if self.loss_resolution != "full":
+                raise ValueError(f"factored needs loss_resolution 'full', not "
+                                 f"{self.loss_resolution!r}")  # fmt: skip
+            if sw != 1.0 or self.distill is not None:
+                raise ValueError("factored combines with neither slope_weight nor distill")
         if self.uses_causes and self.label_mode not in (None, "slope_roughness"):
             raise ValueError(
-                f"slope_weight and aux_slope need the slope & roughness labels; label_mode "
-                f"{self.label_mode!r} has no pixels unsafe by slope alone"
+                f"slope_weight, aux_slope and factored need the slope & roughness labels; "
+                f"label_mode {self.label_mode!r} has no pixels unsafe by slope alone"
             )
         w = self.distill_weight
         if isinstance(w, bool) or not math.isfinite(w) or not 0.0 < w <= 1.0:
@@ -250,8 +262,8 @@ class TrainConfig:
     @property
     def uses_causes(self) -> bool:
         """Whether training reads each pixel's hazard cause (:attr:`slope_weight`,
-        :attr:`aux_slope`)."""
-        return self.slope_weight != 1.0 or self.aux_slope > 0
+        :attr:`aux_slope`, :attr:`factored`)."""
+        return self.slope_weight != 1.0 or self.aux_slope > 0 or self.factored
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form (lists for the directories), as stored in checkpoints."""
@@ -440,8 +452,8 @@ def _open_datasets(cfg: TrainConfig) -> tuple[list[Dataset], list[Dataset]]:
         for ds in train_ds:
             if ds.mode != "slope_roughness":
                 raise ValueError(
-                    f"slope_weight and aux_slope need slope & roughness labels, but {ds.root} "
-                    f"is a {ds.mode!r} dataset (or set label_mode)"
+                    f"slope_weight, aux_slope and factored need slope & roughness labels, but "
+                    f"{ds.root} is a {ds.mode!r} dataset (or set label_mode)"
                 )
     if cfg.crop_size is None and len({int(d.manifest["size"]) for d in train_ds}) > 1:
         raise ValueError("the training datasets differ in image size: set crop_size")
@@ -557,6 +569,7 @@ def _arch(model: BICNet) -> dict[str, Any]:
         **({"condition": list(model.condition)} if model.condition else {}),
         **({"aux_depth": True} if model.aux_depth else {}),
         **({"aux_slope": True} if model.aux_slope else {}),
+        **({"factored": True} if model.factored else {}),
         **({"high_depth": model.high_depth} if model.high_depth else {}),
         **({"views": model.views} if model.views != 1 else {}),
         **({"shifts": model.shifts} if model.shifts != 1 else {}),
@@ -962,7 +975,8 @@ def _train(
     channels = 1 + plane_count(cfg.condition)
     model = BICNet(num_classes=2, in_channels=channels, dropout=cfg.dropout, head=cfg.head,
                    condition=cfg.condition, aux_depth=cfg.aux_depth > 0,
-                   aux_slope=cfg.aux_slope > 0, high_depth=cfg.high_depth)  # fmt: skip
+                   aux_slope=cfg.aux_slope > 0, factored=cfg.factored,
+                   high_depth=cfg.high_depth)  # fmt: skip
     init = None
     if cfg.init is not None and ckpt is None:
         init = init_from(model, cfg.init).to_dict()
@@ -1046,7 +1060,13 @@ def _train(
                     img = img.contiguous(memory_format=torch.channels_last)
                 outputs = model(img)
                 res, sw = cfg.loss_resolution, cfg.slope_weight
-                if teacher is None:
+                if cfg.factored:  # the main head's likelihood of each pixel's cause
+                    w_main, *w_aux = CASCADE_WEIGHTS
+                    loss = w_main * factored_loss(outputs[0], lab) + cascade_loss(
+                        outputs[1:3], lab, weights=w_aux, resolution=res
+                    )
+                    total = loss
+                elif teacher is None:
                     loss = cascade_loss(outputs[:3], lab, resolution=res, slope_weight=sw)
                     total = loss
                 else:  # the logged loss stays the hard-label cascade loss

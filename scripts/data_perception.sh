@@ -24,6 +24,8 @@
 # --slope-weight), into OUT ..._slopew$W; validation and selection stay unweighted.
 # AUX_SLOPE=W adds the training-only head that scores safe against slope-alone pixels
 # (bennu-hd train --aux-slope W), into OUT ..._auxslope$W; inference is unchanged.
+# FACTORED=1 makes the main head predict P(not rough) and P(not steep | not rough), P(safe)
+# their product (bennu-hd train --factored), into OUT ..._factored.
 # CONDITION=NAMES (comma-separated, e.g. sun,up) feeds those per-frame values as input planes
 # (perception.condition: the sun and gravity directions in the camera frame), into OUT
 # ..._cond_<names joined by _>; everything else as the unconditioned run.
@@ -92,6 +94,17 @@ number_option() {  # NAME VALUE OFF FLAG TAG
 }
 number_option SLOPE_WEIGHT "${SLOPE_WEIGHT:-1}" 1 --slope-weight slopew
 number_option AUX_SLOPE "${AUX_SLOPE:-0}" 0 --aux-slope auxslope
+case "${FACTORED:-0}" in
+    0) ;;
+    1)
+        if [ "$MODE" != slope_roughness ]; then
+            echo "FACTORED=1 needs MODE=slope_roughness, got MODE=$MODE" >&2
+            exit 2
+        fi
+        suffix="${suffix}_factored" head_env="$head_env FACTORED=1"
+        train_args+=(--factored) ;;
+    *) echo "FACTORED must be 0 or 1, got FACTORED=$FACTORED" >&2; exit 2 ;;
+esac
 OUT=${OUT:-runs/hires/nko_ocams_lr3e-3_x$FACTOR$suffix}
 WORKERS=${WORKERS:-2}
 frames=$((240 * FACTOR))

@@ -16,6 +16,7 @@ from perception.bicnet import BICNet, factored_logits, factored_loss
 from perception.mc import mc_predict
 from perception.metrics import SAFE_LABEL, SLOPE_ALONE_LABEL, UNSAFE_LABEL
 from perception.train import TrainConfig, load_checkpoint
+from tests._pixels import labelled_pixels
 from tests._train_runs import straight_and_resumed
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -44,20 +45,14 @@ def _loop_nll(ab: torch.Tensor, labels: torch.Tensor) -> float:
     """Mean -log P(outcome) over the labelled pixels, pixel by pixel: (a, b) upsampled as
     inference upsamples (bilinear, align_corners), rough: 1 - s(a), slope alone: s(a)(1 - s(b)),
     safe: s(a) s(b)."""
-    n, hh, ww = labels.shape
+    _, hh, ww = labels.shape
     up = F.interpolate(ab.double(), size=(hh, ww), mode="bilinear", align_corners=True)
     total, count = 0.0, 0
-    for i in range(n):
-        for y in range(hh):
-            for x in range(ww):
-                c = int(labels[i, y, x])
-                if c == 255:
-                    continue
-                pa, pb = _sig(float(up[i, 0, y, x])), _sig(float(up[i, 1, y, x]))
-                prob = {UNSAFE_LABEL: 1 - pa, SLOPE_ALONE_LABEL: pa * (1 - pb),
-                        SAFE_LABEL: pa * pb}[c]  # fmt: skip
-                total -= math.log(prob)
-                count += 1
+    for i, y, x, c in labelled_pixels(labels):
+        pa, pb = _sig(float(up[i, 0, y, x])), _sig(float(up[i, 1, y, x]))
+        prob = {UNSAFE_LABEL: 1 - pa, SLOPE_ALONE_LABEL: pa * (1 - pb), SAFE_LABEL: pa * pb}[c]
+        total -= math.log(prob)
+        count += 1
     return total / count
 
 

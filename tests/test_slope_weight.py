@@ -17,6 +17,7 @@ from hd_gym.dataset import Dataset
 from perception.bicnet import CASCADE_WEIGHTS, BICNet, cascade_loss, slope_alone_loss
 from perception.metrics import SLOPE_ALONE_LABEL, slope_alone_coded
 from perception.train import TrainConfig, _torch_data, load_checkpoint, train
+from tests._pixels import labelled_pixels
 from tests._train_runs import straight_and_resumed
 
 FAST = dict(epochs=1, batch_size=2, crop_size=32, mc_samples=2, threshold_images=2, seed=5,
@@ -46,22 +47,17 @@ def _loop_loss(outputs, labels, weight: float) -> float:
     (align_corners) to the labels, -log softmax of the pixel's class (slope alone counting as
     unsafe), weighted ``weight`` at slope-alone pixels, 1 elsewhere, 0 where ignored."""
     total = 0.0
-    n, hh, ww = labels.shape
+    _, hh, ww = labels.shape
     for out, head_w in zip(outputs, CASCADE_WEIGHTS, strict=True):
         up = F.interpolate(out.double(), size=(hh, ww), mode="bilinear", align_corners=True)
         num = den = 0.0
-        for i in range(n):
-            for y in range(hh):
-                for x in range(ww):
-                    c = int(labels[i, y, x])
-                    if c == 255:
-                        continue
-                    z = up[i, :, y, x].tolist()
-                    cls = 0 if c == SLOPE_ALONE_LABEL else c
-                    ce = math.log(sum(math.exp(v) for v in z)) - z[cls]
-                    w = weight if c == SLOPE_ALONE_LABEL else 1.0
-                    num += w * ce
-                    den += w
+        for i, y, x, c in labelled_pixels(labels):
+            z = up[i, :, y, x].tolist()
+            cls = 0 if c == SLOPE_ALONE_LABEL else c
+            ce = math.log(sum(math.exp(v) for v in z)) - z[cls]
+            w = weight if c == SLOPE_ALONE_LABEL else 1.0
+            num += w * ce
+            den += w
         total += head_w * num / max(den, 1.0)
     return total
 

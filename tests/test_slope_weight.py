@@ -181,9 +181,8 @@ def test_slope_alone_loss_against_a_pixel_loop() -> None:
     labels[torch.rand(2, 13, 13, generator=g) < 0.1] = 255
     up = F.interpolate(logits.double(), size=(13, 13), mode="bilinear", align_corners=True)
     num = den = 0.0
-    for i, y, x in np.ndindex(2, 13, 13):
-        c = int(labels[i, y, x])
-        if c not in (1, SLOPE_ALONE_LABEL):  # rough-unsafe (0) and ignored pixels: left out
+    for i, y, x, c in labelled_pixels(labels):
+        if c == 0:  # rough-unsafe pixels: left out
             continue
         z = up[i, :, y, x].tolist()
         num += math.log(sum(math.exp(v) for v in z)) - z[1 if c == 1 else 0]

@@ -7,8 +7,12 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
+from perception.metrics import IGNORE_LABEL
 
-def labelled_pixels(labels: torch.Tensor, ignore: int = 255) -> Iterator[tuple[int, int, int, int]]:
+
+def labelled_pixels(
+    labels: torch.Tensor, ignore: int = IGNORE_LABEL
+) -> Iterator[tuple[int, int, int, int]]:
     """``(image, row, column, code)`` of every pixel of ``labels`` (N, H, W) not ``ignore``."""
     for i, y, x in np.ndindex(*labels.shape):
         c = int(labels[i, y, x])
